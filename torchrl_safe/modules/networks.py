@@ -85,14 +85,23 @@ def build_state_action_critic(
     output_activation: nn.Module | None = None,
 ) -> ValueOperator:
     """An MLP ``Q(s, a)`` reading ``in_keys`` (concatenated) and writing ``out_key``."""
-    layers = [
-        MLP(
-            in_features=observation_dim + action_dim,
-            out_features=out_features,
-            num_cells=list(hidden_sizes),
-            activation_class=activation_class(activation),
-        )
-    ]
+    net = MLP(
+        in_features=observation_dim + action_dim,
+        out_features=out_features,
+        num_cells=list(hidden_sizes),
+        activation_class=activation_class(activation),
+    )
     if output_activation is not None:
-        layers.append(output_activation)
-    return ValueOperator(nn.Sequential(*layers), in_keys=list(in_keys), out_keys=[out_key])
+        net = _ConcatThen(nn.Sequential(net, output_activation))
+    return ValueOperator(net, in_keys=list(in_keys), out_keys=[out_key])
+
+
+class _ConcatThen(nn.Module):
+    """Concatenate the inputs on the last dimension, then apply ``net``."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat(inputs, -1))
