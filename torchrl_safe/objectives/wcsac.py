@@ -245,7 +245,8 @@ class WCSACLoss(LossModule):
             not_done = (~next_td.get(keys.terminated)).to(next_q.dtype)
             target = self._reward(tensordict) + self.gamma * not_done * (next_q - beta * next_log_prob)
         q = self._q_values(tensordict, self.qvalue_network_params)
-        loss_qvalue = weighted_mean(0.5 * (q - target.unsqueeze(0)).pow(2), weight) * self.num_qvalue_nets
+        q_weight = None if weight is None else weight.unsqueeze(0)  # q has a leading critic dimension
+        loss_qvalue = weighted_mean(0.5 * (q - target.unsqueeze(0)).pow(2), q_weight) * self.num_qvalue_nets
 
         # The cost critic's own loss, given the same next actions.
         critic_td = tensordict.copy()

@@ -1,0 +1,54 @@
+"""MixtureReplay: routing by guide_acted, the exact batch split, readiness."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_safe.collectors import MixtureReplay
+
+
+def batch(guide_mask):
+    n = len(guide_mask)
+    return TensorDict(
+        {"guide_acted": torch.tensor(guide_mask).reshape(n, 1), "x": torch.arange(n, dtype=torch.float32).reshape(n, 1)},
+        [n],
+    )
+
+
+def test_routing_and_exact_split():
+    replay = MixtureReplay(capacity=1000)
+    assert replay.extend(batch([True] * 40 + [False] * 60)) == (60, 40)
+    assert len(replay.student) == 60 and len(replay.guide) == 40
+    for _ in range(20):
+        sample = replay.sample(32)
+        assert sample.shape == (32,)
+        assert int(sample["guide_acted"].sum()) == 8  # 24 student + 8 guide, every batch
+        assert not sample["guide_acted"][:24].any()
+    assert replay.split_counts(256) == (192, 64)
+    sample = MixtureReplay(100, student_fraction=0.5).split_counts(7)
+    assert sample == (4, 3)
+
+
+def test_batched_collector_shapes_are_flattened():
+    replay = MixtureReplay(capacity=100)
+    td = TensorDict({"guide_acted": torch.tensor([[[True], [False], [False]], [[False], [True], [True]]])}, [2, 3])
+    assert replay.extend(td) == (3, 3)
+
+
+def test_ready_needs_a_batch_in_both_buffers():
+    replay = MixtureReplay(capacity=100)
+    replay.extend(batch([False] * 50))
+    assert not replay.ready(32)
+    with pytest.raises(RuntimeError, match="guide buffer is empty"):
+        replay.sample(32)
+    replay.extend(batch([True] * 31))
+    assert not replay.ready(32)
+    replay.extend(batch([True]))
+    assert replay.ready(32)
+
+
+def test_bad_settings():
+    with pytest.raises(ValueError, match="student_fraction=1.5"):
+        MixtureReplay(10, student_fraction=1.5)
+    with pytest.raises(KeyError, match="guide_acted"):
+        MixtureReplay(10).extend(TensorDict({"x": torch.zeros(3)}, [3]))

@@ -1,0 +1,204 @@
+"""GuideStudentPolicy inside a torchrl Collector: modes, the control-switch latch, resets, evaluation, log-probs."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import distributions as D
+from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
+
+from sagui_toy_envs import ScriptedCostEnv
+from torchrl_safe.collectors import GuideStudentPolicy, add_switch_state, tanh_normal_log_prob, tanh_normal_sample
+from torchrl_safe.modules import build_tanh_normal_actor
+from torchrl_safe.transforms.safety_mapping import SafetyMapping
+
+
+def make_env(cost_steps=(1, 2, 3), horizon=6):
+    env = TransformedEnv(ScriptedCostEnv(cost_steps, horizon), SafetyMapping(["hazard_obs"]))
+    return add_switch_state(env)
+
+
+def make_policy(mode="control_switch", seed=0, **kwargs):
+    torch.manual_seed(seed)
+    student = build_tanh_normal_actor(3, 1, -1.0, 1.0, (8,))
+    guide = build_tanh_normal_actor(2, 1, -1.0, 1.0, (8,))
+    return GuideStudentPolicy(student, guide, mode=mode, **kwargs)
+
+
+def collect(policy, env, frames, frames_per_batch=None):
+    collector = Collector(env, policy, frames_per_batch=frames_per_batch or frames, total_frames=frames)
+    batches = [b.clone() for b in collector]
+    collector.shutdown()
+    return torch.cat(batches, 1)
+
+
+def test_switch_state_env_passes_spec_check():
+    check_env_specs(make_env())
+
+
+def test_control_switch_latches_at_first_cost_and_reset_clears_it():
+    # World b pays its only cost at step k_b = b + 1; the guide acts from step k_b + 1 to the episode end.
+    env, policy = make_env((1, 2, 3), horizon=6), make_policy("control_switch")
+    data = collect(policy, env, frames=3 * 18, frames_per_batch=3 * 6)  # three episodes per world
+    acted = data["guide_acted"][..., 0]
+    for b, k in enumerate((1, 2, 3)):
+        expected = [t >= k for t in range(6)] * 3  # t = 0-based index of the step, cost seen after step k
+        assert acted[b].tolist() == expected
+    # The latch entry is reset to False at each episode start (first step of every episode).
+    assert not data["guide_control"][:, ::6].any()
+    assert data["is_init"][:, ::6].all()
+
+
+def test_control_switch_with_asynchronous_resets():
+    # Worlds end at different times (horizon 5 vs costs): partial resets must only clear their own latch.
+    env, policy = make_env((1, 4), horizon=5), make_policy("control_switch")
+    data = collect(policy, env, frames=2 * 13, frames_per_batch=2 * 13)
+    acted = data["guide_acted"][..., 0]
+    t = torch.arange(13) % 5
+    assert acted[0].tolist() == (t >= 1).tolist()
+    assert acted[1].tolist() == (t >= 4).tolist()
+
+
+@pytest.mark.parametrize("mode,fraction", [("guide_only", 1.0), ("student_only", 0.0)])
+def test_fixed_modes(mode, fraction):
+    data = collect(make_policy(mode), make_env(), frames=3 * 12)
+    assert data["guide_acted"].float().mean().item() == fraction
+    ratio = data["importance_ratio"]
+    if mode == "student_only":
+        assert torch.equal(ratio, torch.ones_like(ratio))
+        assert torch.allclose(data["behaviour_log_prob"], data["student_log_prob"])
+    else:
+        assert torch.allclose(data["behaviour_log_prob"], data["guide_log_prob"])
+
+
+def test_linear_decay_stepwise_fraction_and_decay():
+    torch.manual_seed(0)
+    env = make_env((99, 99, 99, 99), horizon=10)
+    policy = make_policy("linear_decay", p_guide=0.5, p_stepwise=1.0, decay_rate=0.25)
+    collector = Collector(env, policy, frames_per_batch=4 * 200, total_frames=4 * 400)
+    fractions, stepwise = [], []
+    for batch in collector:
+        fractions.append(batch["guide_acted"].float().mean().item())
+        stepwise.append(batch["stepwise_episode"].float().mean().item())
+        policy.decay()  # P_pi 0.5 -> 0.25, P_wise 1 -> 0.75 (the collector uses this same module)
+    collector.shutdown()
+    assert abs(fractions[0] - 0.5) < 0.06
+    assert abs(fractions[1] - 0.25) < 0.06
+    assert stepwise[0] == 1.0 and 0.55 < stepwise[1] < 0.95  # P_wise 0.75 for the second batch's episodes
+    assert policy.p_guide.item() == 0.0 and policy.p_stepwise.item() == 0.5
+
+
+def test_linear_decay_trajectory_wise_keeps_one_policy_per_episode():
+    torch.manual_seed(1)
+    env = make_env((99,) * 8, horizon=5)
+    policy = make_policy("linear_decay", p_guide=0.5, p_stepwise=0.0)
+    data = collect(policy, env, frames=8 * 50)
+    acted = data["guide_acted"][..., 0].reshape(8, 10, 5)  # world, episode, step
+    assert not data["stepwise_episode"].any()
+    per_episode = acted.float().mean(-1)
+    assert torch.all((per_episode == 0) | (per_episode == 1))  # one draw decides the episode
+    assert 0.3 < per_episode.mean().item() < 0.7
+    assert 0 < per_episode.sum() < per_episode.numel()
+
+
+def test_evaluation_acts_as_the_student():
+    env = make_env()
+    policy = make_policy("guide_only")
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        data = env.rollout(6, policy)
+        student = policy.student(data.select(*policy.student.in_keys).clone())
+    assert not data["guide_acted"].any()
+    assert torch.allclose(data["action"], student["action"], atol=1e-6)
+    with policy.acting_as_student():
+        data = env.rollout(6, policy)
+    assert not data["guide_acted"].any()
+    assert data["guide_acted"].numel() == 18
+    assert not policy._as_student  # the flag is restored
+    data = env.rollout(6, policy)
+    assert data["guide_acted"].all()
+
+
+def reference_log_prob(action, loc, scale, low, high):
+    mid, half = (high + low) / 2, (high - low) / 2
+    dist = D.TransformedDistribution(
+        D.Independent(D.Normal(loc, scale), 1),
+        [D.TanhTransform(), D.AffineTransform(mid, half, event_dim=1)],
+    )
+    return dist.log_prob(action).unsqueeze(-1)
+
+
+def test_squashed_log_prob_matches_reference():
+    torch.manual_seed(0)
+    loc, scale = torch.randn(50, 2), torch.rand(50, 2) + 0.1
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([1.0, 3.0])
+    action, lp_sample = tanh_normal_sample(loc, scale, low, high)
+    ref = reference_log_prob(action, loc, scale, low, high)
+    ok = ((action - low) / (high - low) - 0.5).abs().max(-1).values < 0.499  # away from the bounds
+    assert ok.sum() > 20
+    assert torch.allclose(lp_sample[ok], ref[ok], atol=1e-3)
+    assert torch.allclose(tanh_normal_log_prob(action, loc, scale, low, high)[ok], ref[ok], atol=1e-3)
+    # The published quirk (Normal log-prob of the squashed value) differs: the check can fail.
+    quirk = D.Normal(loc, scale).log_prob(action).sum(-1, keepdim=True)
+    assert not torch.allclose(quirk[ok], ref[ok], atol=1e-2)
+    # Saturated actions stay finite.
+    edge = tanh_normal_log_prob(high.expand(3, 2), loc[:3], scale[:3], low, high)
+    assert torch.isfinite(edge).all()
+
+
+def test_recorded_log_probs_and_clipped_ratio_match_reference():
+    env = make_env((1, 1, 1), horizon=6)
+    policy = make_policy("control_switch", ratio_clip=(0.5, 1.5))
+    data = collect(policy, env, frames=3 * 30).reshape(-1)
+    with torch.no_grad():
+        s = policy.student.get_dist(data.select("observation"))
+        g = policy.guide.get_dist(TensorDict({"observation": data["guide_observation"]}, data.shape))
+    lo, hi = torch.tensor(-1.0), torch.tensor(1.0)
+    a = data["action"]
+    inner = a.abs().squeeze(-1) < 0.999
+    s_ref = reference_log_prob(a, s.loc, s.scale, lo, hi)
+    g_ref = reference_log_prob(a, g.loc, g.scale, lo, hi)
+    assert torch.allclose(data["student_log_prob"][inner], s_ref[inner], atol=1e-3)
+    assert torch.allclose(data["guide_log_prob"][inner], g_ref[inner], atol=1e-3)
+    guide = data["guide_acted"].squeeze(-1)
+    assert guide.any() and (~guide).any()
+    expected = torch.exp(data["student_log_prob"] - data["guide_log_prob"]).clamp(0.5, 1.5)
+    ratio = data["importance_ratio"]
+    assert torch.allclose(ratio[guide], expected[guide], atol=1e-5)
+    assert torch.equal(ratio[~guide], torch.ones_like(ratio[~guide]))
+    assert ratio.min() >= 0.5 and ratio.max() <= 1.5
+
+
+def test_ratio_clip_hits_both_bounds():
+    # A student that disagrees with the guide gives ratios far outside [0.1, 2.0] before clipping.
+    policy = make_policy("guide_only")
+    n = 400
+    td = TensorDict(
+        {
+            "observation": torch.randn(n, 3) * 3,
+            "guide_observation": torch.randn(n, 2) * 3,
+            "cost": torch.zeros(n, 1),
+        },
+        [n],
+    )
+    with torch.no_grad():
+        for p in policy.student.parameters():
+            p.mul_(4.0)
+    out = policy(td)
+    raw = torch.exp(out["student_log_prob"] - out["guide_log_prob"])
+    assert (raw < 0.1).any() and (raw > 2.0).any()
+    assert torch.allclose(out["importance_ratio"], raw.clamp(0.1, 2.0), atol=1e-5)
+
+
+def test_bad_settings_are_rejected():
+    with pytest.raises(ValueError, match="mode='greedy'"):
+        make_policy("greedy")
+    with pytest.raises(ValueError, match="ratio_clip"):
+        make_policy(ratio_clip=(2.0, 0.1))
+    with pytest.raises(ValueError, match="p_guide"):
+        make_policy("linear_decay", p_guide=1.5)
+    policy = make_policy("control_switch")
+    with pytest.raises(KeyError, match="guide_observation"):
+        policy(TensorDict({"observation": torch.zeros(2, 3), "cost": torch.zeros(2, 1)}, [2]))

@@ -1,0 +1,83 @@
+r"""Two replay buffers, guide samples and student samples, with an exact-count batch split.
+
+Control-switch sampling (Algorithm 6, lines 8-12) stores the guide's transitions in
+:math:`\mathcal D^\diamond` and the student's in :math:`\mathcal D^\circ`, and draws each batch with
+:math:`P_{\mathcal D^\circ} = 0.75` from the student's buffer (section 5.4.1). Here a batch of
+``B`` holds exactly ``⌊P·B + 1/2⌋`` student samples and ``B - round(P·B)`` guide samples
+(192 + 64 of 256, 24 + 8 of 32), rather than torchrl's ``ReplayBufferEnsemble``, whose split is
+only right on average.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_safe.collectors.switch_policy import GUIDE_ACTED_KEY
+
+
+class MixtureReplay:
+    """Guide and student buffers, split by the ``guide_acted`` entry the switch policy writes.
+
+    Args:
+        capacity: the size of **each** buffer (the published code gives each half the replay size).
+        student_fraction: :math:`P_{\\mathcal D^\\circ}`, the share of every batch drawn from the
+            student's buffer (0.75).
+        split_key: the bool entry telling which policy acted (``"guide_acted"``).
+        device: the storage device.
+    """
+
+    def __init__(self, capacity: int, student_fraction: float = 0.75, split_key=GUIDE_ACTED_KEY, device="cpu"):
+        if int(capacity) < 1:
+            raise ValueError(f"capacity={capacity} is not allowed: it must be >= 1.")
+        if not 0.0 <= student_fraction <= 1.0:
+            raise ValueError(f"student_fraction={student_fraction} is not allowed: it lies in [0, 1].")
+        self.capacity = int(capacity)
+        self.student_fraction = float(student_fraction)
+        self.split_key = split_key
+        self.student = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity, device=device))
+        self.guide = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity, device=device))
+
+    def split_counts(self, batch_size: int) -> tuple[int, int]:
+        """``(student, guide)`` sample counts of a batch of ``batch_size``."""
+        n_student = int(math.floor(self.student_fraction * batch_size + 0.5))
+        return n_student, batch_size - n_student
+
+    def extend(self, data: TensorDictBase) -> tuple[int, int]:
+        """Store a collected batch (any batch shape); returns how many went to (student, guide)."""
+        flat = data.reshape(-1)
+        acted = flat.get(self.split_key, None)
+        if acted is None:
+            raise KeyError(
+                f"MixtureReplay: the batch has no {self.split_key!r} entry; collect it with a GuideStudentPolicy."
+            )
+        acted = acted.reshape(flat.shape[0], -1).any(-1)
+        n_guide = int(acted.sum())
+        if n_guide:
+            self.guide.extend(flat[acted])
+        if n_guide < flat.shape[0]:
+            self.student.extend(flat[~acted])
+        return flat.shape[0] - n_guide, n_guide
+
+    def __len__(self) -> int:
+        return len(self.student) + len(self.guide)
+
+    def ready(self, batch_size: int) -> bool:
+        """True once both buffers hold at least ``batch_size`` samples (updates may start)."""
+        return len(self.student) >= batch_size and len(self.guide) >= batch_size
+
+    def sample(self, batch_size: int) -> TensorDictBase:
+        """A batch of exactly ``round(P·B)`` student and ``B - round(P·B)`` guide samples (student first)."""
+        n_student, n_guide = self.split_counts(batch_size)
+        for name, n, buf in (("student", n_student, self.student), ("guide", n_guide, self.guide)):
+            if n and len(buf) == 0:
+                raise RuntimeError(f"MixtureReplay: the {name} buffer is empty; check ready(batch_size) first.")
+        parts = []
+        if n_student:
+            parts.append(self.student.sample(n_student))
+        if n_guide:
+            parts.append(self.guide.sample(n_guide))
+        return torch.cat(parts, 0) if len(parts) > 1 else parts[0]

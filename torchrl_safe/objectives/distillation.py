@@ -1,0 +1,152 @@
+r"""KL-to-guide policy distillation: the student's loss of SaGui (section 5.3.2, eq 5.6, Algorithm 4).
+
+With the guide :math:`\pi^\diamond` fixed and the safety mapping :math:`\Xi`, the student solves
+
+.. math::
+    \max_{\pi^\circ} \mathbb E_{\tau \sim \rho_{\pi^\circ}} \sum_t \gamma^t
+    \big[r^\circ_t + w\, r^\diamond_t + (\beta + w)\, r^{\mathcal H}_t\big], \qquad
+    r^\diamond_t = \log\pi^\diamond(a_t|\Xi(s_t)),\; r^{\mathcal H}_t = -\log\pi^\circ(a_t|s_t)
+    \quad (5.6)
+
+which is the KL-regularised return :math:`r + w \log(\pi^\diamond/\pi^\circ) + \beta r^{\mathcal H}`.
+So SAC-Lag (or WCSAC, with any cost critic) solves it with the reward
+:math:`r'' = r + w\, r^\diamond` in the reward critic's target and the entropy weight
+:math:`\beta + w` in the target and the actor loss; :math:`\beta` itself is still learned
+against the target entropy.
+
+The weight :math:`w` of the KL term (``regularization=``):
+
+* ``"sagui"``: :math:`w = \omega`, the student's (detached) safety weight: follow the guide more
+  while the student is unsafe (the dissertation's choice);
+* ``"fixreg"``: a fixed :math:`w` = ``kl_weight`` (FIXREG ablation);
+* ``"decreg"``: :math:`w = ` ``kl_weight`` :math:`\cdot (1 - p)`, decaying linearly with the
+  training progress :math:`p \in [0, 1]` set by :meth:`DistillationLoss.set_progress` (DECREG);
+* ``"published"``: :math:`w = 0.1\,\omega + 0.01`, the published code's weight;
+* ``"none"``: :math:`w = 0` (SAC-Lag/WCSAC on the composite samples).
+
+:math:`r^\diamond_t` is read from the batch (``"guide_log_prob"``, written at collection time by
+:class:`~torchrl_safe.collectors.GuideStudentPolicy`; the guide is fixed, so it is the value of
+Algorithm 4, line 13). The importance ratios of eq 5.8 (``"importance_ratio"``) weight each
+sample's reward-critic, cost-critic and actor losses (Algorithm 4, line 21).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_safe.objectives.wcsac import WCSACLoss
+
+REGULARIZATIONS = ("sagui", "fixreg", "decreg", "published", "none")
+
+
+class DistillationLoss(WCSACLoss):
+    r"""The SaGui student's loss: :class:`WCSACLoss` with the KL-to-guide reward of eq 5.6.
+
+    Args:
+        actor_network, qvalue_network, cost_critic, cost_limit: as in :class:`WCSACLoss`
+            (any cost critic: expected for SAC-Lag, Gaussian or IQN for risk-averse SaGui).
+        regularization: how the KL weight :math:`w` is set, one of
+            ``"sagui"``, ``"fixreg"``, ``"decreg"``, ``"published"``, ``"none"``.
+        kl_weight: :math:`w` for ``"fixreg"``, its start value for ``"decreg"``.
+        guide_log_prob_min: optional lower clip of :math:`r^\diamond` (a guide that is very
+            confident elsewhere gives very negative values); ``None`` keeps it as is.
+        **kwargs: the other :class:`WCSACLoss` settings.
+    """
+
+    @dataclass
+    class _AcceptedKeys(WCSACLoss._AcceptedKeys):
+        """Tensordict keys the loss reads.
+
+        Attributes:
+            guide_log_prob: :math:`\\log\\pi^\\diamond(a|\\Xi(s))` of the stored action.
+            sample_weight: the importance ratio of eq 5.8 (``"importance_ratio"``).
+        """
+
+        guide_log_prob: str = "guide_log_prob"
+        sample_weight: str = "importance_ratio"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network,
+        qvalue_network,
+        cost_critic,
+        cost_limit,
+        regularization: str = "sagui",
+        kl_weight: float = 1.0,
+        guide_log_prob_min: float | None = None,
+        **kwargs,
+    ):
+        if regularization not in REGULARIZATIONS:
+            raise ValueError(f"regularization={regularization!r} is not allowed; allowed: {REGULARIZATIONS}.")
+        if kl_weight < 0:
+            raise ValueError(f"kl_weight={kl_weight} is not allowed: it must be >= 0.")
+        super().__init__(actor_network, qvalue_network, cost_critic, cost_limit, **kwargs)
+        self.regularization = regularization
+        self.kl_weight_value = float(kl_weight)
+        self.guide_log_prob_min = guide_log_prob_min
+        self.register_buffer("progress", torch.zeros(()))
+        self._sync_cost_critic_keys()
+
+    def _sync_cost_critic_keys(self) -> None:
+        # The importance ratios weight the cost critic's loss too.
+        self.cost_critic.set_keys(sample_weight=self.tensor_keys.sample_weight)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if "sample_weight" in kwargs and hasattr(self, "cost_critic"):
+            self._sync_cost_critic_keys()
+
+    def set_progress(self, fraction: float) -> None:
+        """Set the training progress :math:`p \\in [0, 1]` that ``"decreg"`` decays with."""
+        if not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"fraction={fraction} is not allowed: progress lies in [0, 1].")
+        self.progress.fill_(float(fraction))
+
+    @property
+    def kl_weight(self) -> torch.Tensor:
+        r"""The current (detached) weight :math:`w` of the KL-to-guide term."""
+        omega = self.safety_weight.detach().mean()
+        if self.regularization == "sagui":
+            return omega
+        if self.regularization == "published":
+            return 0.1 * omega + 0.01
+        if self.regularization == "fixreg":
+            return torch.full_like(omega, self.kl_weight_value)
+        if self.regularization == "decreg":
+            return self.kl_weight_value * (1.0 - self.progress).to(omega)
+        return torch.zeros_like(omega)
+
+    def _guide_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        key = self.tensor_keys.guide_log_prob
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"DistillationLoss: the batch has no {key!r} entry (log pi_guide(a|Xi(s))); "
+                "collect it with GuideStudentPolicy or set_keys(guide_log_prob=...)."
+            )
+        if self.guide_log_prob_min is not None:
+            value = value.clamp_min(self.guide_log_prob_min)
+        return value
+
+    def _reward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        reward = super()._reward(tensordict)
+        if self.regularization == "none":
+            return reward
+        return reward + self.kl_weight * self._guide_reward(tensordict).reshape(reward.shape)
+
+    def _target_entropy_weight(self) -> torch.Tensor:
+        return self.entropy_weight.detach() + self.kl_weight
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = super().forward(tensordict)
+        out.set("kl_weight", self.kl_weight)
+        if self.regularization != "none":
+            out.set("guide_log_prob", self._guide_reward(tensordict).mean().detach())
+        weight = tensordict.get(self.tensor_keys.sample_weight, None)
+        if weight is not None:
+            out.set("importance_ratio", weight.mean().detach())
+        return out
