@@ -1,0 +1,4 @@
+# @package _global_
+logger:
+  backend: csv
+  project: torchrl-safe

@@ -1,0 +1,30 @@
+# WCSAC / SAC-Lag (chapters 3-4). `python recipes/wcsac.py env=pointgoal critic=iqn alpha=0.5`
+defaults:
+  - env: spy_unimodal
+  - critic: expected
+  - algo: sac_lag
+  - network: default
+  - schedule: default
+  - logger: csv
+  - _self_
+
+alpha: 1.0            # risk level of the CVaR constraint, in (0, 1]; 1 = risk-neutral
+cost_limit: null      # episode cost limit d; null = the env's default
+seed: 0
+total_frames: 30000   # environment steps of training
+eval_episodes: 1000   # episodes of the final risk-aware evaluation
+resume: false         # continue from the last checkpoint in the run directory
+device: cpu
+threads: 1            # torch intra-op threads per run (sweeps run several runs at once)
+
+hydra:
+  run:
+    dir: outputs/wcsac/${hydra.job.override_dirname}
+  sweep:
+    dir: multirun/wcsac/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [resume, eval_episodes, logger, threads]

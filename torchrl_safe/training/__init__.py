@@ -1,0 +1,37 @@
+"""The shared runtime of the recipes: config validation, builders, the off-policy loop,
+logging, checkpoints and the final evaluation. Hydra stays in the recipes."""
+
+from torchrl_safe.training.builders import (
+    build_actor,
+    build_env,
+    build_loss,
+    build_optimizer,
+    build_replay,
+    build_target_updater,
+    episode_cost_limit,
+)
+from torchrl_safe.training.checkpoint import Checkpointer
+from torchrl_safe.training.config import ConfigError, validate_schedule, validate_wcsac_config
+from torchrl_safe.training.evaluate import build_eval_env, evaluate_policy
+from torchrl_safe.training.off_policy import OffPolicyTrainer, Schedule, sum_losses
+from torchrl_safe.training.run_log import RunLogger
+
+__all__ = [
+    "Checkpointer",
+    "ConfigError",
+    "OffPolicyTrainer",
+    "RunLogger",
+    "Schedule",
+    "build_actor",
+    "build_env",
+    "build_eval_env",
+    "build_loss",
+    "build_optimizer",
+    "build_replay",
+    "build_target_updater",
+    "episode_cost_limit",
+    "evaluate_policy",
+    "sum_losses",
+    "validate_schedule",
+    "validate_wcsac_config",
+]

@@ -1,0 +1,134 @@
+"""Build the pieces of a recipe from its (validated) config.
+
+Each builder takes plain values or a config node and returns a plain TorchRL object, so a
+parameter such as the risk level travels config -> builder -> loss exactly once.
+"""
+
+from __future__ import annotations
+
+import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from torchrl_safe.conventions import discounted_cost_limit
+from torchrl_safe.envs import make_env
+from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
+from torchrl_safe.objectives import WCSACLoss
+from torchrl_safe.objectives.builders import make_cost_critic
+from torchrl_safe.transforms import EpisodeCost
+
+
+def _plain(node) -> dict:
+    """A config node (OmegaConf or dict) as a plain dict."""
+    try:
+        from omegaconf import OmegaConf
+
+        if OmegaConf.is_config(node):
+            return OmegaConf.to_container(node, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    return dict(node or {})
+
+
+def build_env(env_cfg, seed: int, num_envs: int | None = None, extra_transforms=()) -> TransformedEnv:
+    """``make_env(env.name, ...)`` with episode reward and cost sums (``EpisodeCost``, ``RewardSum``)."""
+    base = make_env(
+        env_cfg["name"],
+        batch_size=num_envs or env_cfg.get("num_envs", 1),
+        seed=seed,
+        **_plain(env_cfg.get("overrides", {})),
+    )
+    return TransformedEnv(base, Compose(EpisodeCost(), RewardSum(), *extra_transforms))
+
+
+def env_dims(env: EnvBase, observation_key="observation") -> tuple[int, int, torch.Tensor, torch.Tensor]:
+    """Observation size, action size and action bounds of ``env``."""
+    obs_dim = env.observation_spec[observation_key].shape[-1]
+    action_spec = env.full_action_spec[env.action_key]
+    return obs_dim, action_spec.shape[-1], action_spec.space.low.reshape(-1, action_spec.shape[-1])[0], \
+        action_spec.space.high.reshape(-1, action_spec.shape[-1])[0]
+
+
+def build_actor(env: EnvBase, network_cfg, observation_key="observation"):
+    """A tanh-Gaussian actor for ``env``, and the ``net`` dict that rebuilds it from a policy file."""
+    obs_dim, act_dim, low, high = env_dims(env, observation_key)
+    net = {
+        "observation_dim": obs_dim,
+        "action_dim": act_dim,
+        "action_low": low.tolist(),
+        "action_high": high.tolist(),
+        "hidden_sizes": list(network_cfg["hidden_sizes"]),
+        "activation": network_cfg.get("activation", "relu"),
+        "in_key": observation_key,
+    }
+    return build_tanh_normal_actor(**net), net
+
+
+def episode_cost_limit(cfg) -> float:
+    """The episode cost limit ``d``: ``cost_limit`` if set, else the env config's."""
+    return float(cfg["cost_limit"] if cfg.get("cost_limit") is not None else cfg["env"]["cost_limit"])
+
+
+def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
+    """The actor-critic loss of ``algo.name`` and the per-step discounted limit it enforces.
+
+    ``sac_lag`` is :class:`WCSACLoss` with the ``critic.name`` cost critic at risk level
+    ``alpha`` (the expected critic at ``alpha = 1`` is SAC-Lag); ``sac`` is torchrl's
+    :class:`~torchrl.objectives.SACLoss`.
+    """
+    algo, critic_cfg, net_cfg = cfg["algo"], _plain(cfg["critic"]), cfg["network"]
+    obs_dim, act_dim, _, _ = env_dims(env)
+    hidden, activation = list(net_cfg["hidden_sizes"]), net_cfg.get("activation", "relu")
+    horizon = int(env.max_episode_steps)
+    d_bar = discounted_cost_limit(episode_cost_limit(cfg), algo["gamma"], horizon)
+    qvalue = build_state_action_critic(obs_dim, act_dim, hidden, activation)
+    target_entropy = algo.get("target_entropy", "auto")
+    if algo["name"] == "sac":
+        loss = SACLoss(
+            actor,
+            qvalue,
+            num_qvalue_nets=algo["num_qvalue_nets"],
+            alpha_init=algo["init_entropy_weight"],
+            fixed_alpha=algo["fixed_entropy_weight"],
+            target_entropy=target_entropy,
+            action_spec=env.full_action_spec[env.action_key],
+        )
+        loss.make_value_estimator(gamma=algo["gamma"])
+        return loss, d_bar
+    critic_settings = {k: v for k, v in critic_cfg.items() if k != "name"}
+    cost_critic = make_cost_critic(
+        critic_cfg["name"], obs_dim, act_dim, hidden, gamma=algo["gamma"], activation=activation, **critic_settings
+    )
+    loss = WCSACLoss(
+        actor,
+        qvalue,
+        cost_critic,
+        cost_limit=d_bar,
+        alpha=float(cfg["alpha"]),
+        gamma=algo["gamma"],
+        num_qvalue_nets=algo["num_qvalue_nets"],
+        init_entropy_weight=algo["init_entropy_weight"],
+        fixed_entropy_weight=algo["fixed_entropy_weight"],
+        target_entropy=target_entropy,
+        init_safety_weight=algo["init_safety_weight"],
+        damping_scale=critic_cfg.get("damping_scale", 0.0),
+        safety_lr_multiplier=critic_cfg.get("safety_lr_multiplier", 1.0),
+        action_dim=act_dim,
+    )
+    return loss, d_bar
+
+
+def build_optimizer(loss: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
+    """One Adam over every loss parameter (the safety weight in its own, faster, group)."""
+    groups = loss.param_groups(lr) if hasattr(loss, "param_groups") else [{"params": list(loss.parameters())}]
+    return torch.optim.Adam(groups, lr=lr)
+
+
+def build_target_updater(loss, tau: float) -> SoftUpdate:
+    return SoftUpdate(loss, tau=tau)
+
+
+def build_replay(buffer_size: int, batch_size: int) -> TensorDictReplayBuffer:
+    """A uniform tensordict replay buffer in memory."""
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)

@@ -1,0 +1,66 @@
+"""Final risk-aware evaluation of a policy: metrics, ``eval.json``, a figure and a table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+from torchrl.envs.utils import ExplorationType
+
+from torchrl_safe.envs import make_env
+from torchrl_safe.evaluation import (
+    DEFAULT_ALPHAS,
+    episode_metrics,
+    format_metrics_table,
+    plot_cost_distribution,
+    run_episodes,
+)
+
+EXPLORATION = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
+
+
+def build_eval_env(env_cfg, seed: int, num_envs: int | None = None):
+    """The evaluation env: ``env.eval_num_envs`` worlds (default 16), its own seed stream."""
+    overrides = env_cfg.get("overrides", {}) or {}
+    try:
+        from omegaconf import OmegaConf
+
+        if OmegaConf.is_config(overrides):
+            overrides = OmegaConf.to_container(overrides, resolve=True)
+    except ImportError:  # pragma: no cover
+        pass
+    n = num_envs or env_cfg.get("eval_num_envs", 16)
+    return make_env(env_cfg["name"], batch_size=n, seed=seed + 1_000_003, **overrides)
+
+
+def evaluate_policy(
+    env,
+    policy,
+    episodes: int,
+    cost_limit: float,
+    run_dir=None,
+    alpha: float | None = None,
+    exploration: str = "deterministic",
+    label: str = "policy",
+) -> dict:
+    """Run ``episodes`` episodes and compute :func:`episode_metrics` at α ∈ {0.1, 0.5, 0.9, alpha}.
+
+    With ``run_dir``, also writes ``eval.json``, ``episodes.pt`` (per-episode returns,
+    costs, lengths) and ``cost_distribution.png``.
+    """
+    if exploration not in EXPLORATION:
+        raise ValueError(f"exploration={exploration!r} is not allowed; allowed: {sorted(EXPLORATION)}.")
+    eps = run_episodes(env, policy, episodes, exploration=EXPLORATION[exploration])
+    alphas = set(DEFAULT_ALPHAS) | ({float(alpha)} if alpha is not None else set())
+    metrics = episode_metrics(eps.returns, eps.costs, eps.lengths, cost_limit, alphas=alphas)
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "eval.json").write_text(json.dumps(metrics, indent=2))
+        torch.save({"returns": eps.returns, "costs": eps.costs, "lengths": eps.lengths}, run_dir / "episodes.pt")
+        plot_cost_distribution({label: eps.costs}, cost_limit, run_dir / "cost_distribution.png", alpha=alpha)
+    return metrics
+
+
+__all__ = ["build_eval_env", "evaluate_policy", "format_metrics_table"]

@@ -1,0 +1,241 @@
+"""The off-policy training loop shared by the recipes.
+
+One straight data path: env -> ``Collector`` -> replay buffer -> loss -> optimizer, with a
+target-network update after every gradient step, logging, periodic evaluation and
+checkpoints on the side::
+
+    for batch in collector:                      # frames_per_batch env steps
+        replay.extend(batch)
+        if ready: for _ in range(updates_per_batch):
+            losses = loss(replay.sample()); sum(losses).backward(); optimizer.step(); soft_update.step()
+        log / evaluate / checkpoint when due
+
+Resuming restores networks, optimizer, loss weights, replay buffer, counters, RNG and the
+log, then collects only the frames still missing.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+from tqdm import tqdm
+
+from torchrl_safe.conventions import EPISODE_COST_KEY
+from torchrl_safe.training.checkpoint import Checkpointer
+from torchrl_safe.training.run_log import RunLogger
+
+
+@dataclass
+class Schedule:
+    """When to collect, update, log, evaluate and checkpoint (all in env frames)."""
+
+    total_frames: int
+    frames_per_batch: int = 100
+    updates_per_batch: int = 100
+    batch_size: int = 256
+    init_random_frames: int = 500
+    update_after: int = 500
+    log_every: int = 1000
+    eval_every: int = 0
+    checkpoint_every: int = 5000
+
+    @classmethod
+    def from_config(cls, total_frames: int, schedule_cfg) -> "Schedule":
+        keys = set(cls.__dataclass_fields__) - {"total_frames"}
+        return cls(total_frames=int(total_frames), **{k: int(schedule_cfg[k]) for k in keys if k in schedule_cfg})
+
+
+def sum_losses(losses: TensorDictBase) -> torch.Tensor:
+    """The trainer convention: every entry whose name starts with ``loss`` is summed."""
+    return sum(v for k, v in losses.items() if k.startswith("loss"))
+
+
+@dataclass
+class OffPolicyTrainer:
+    """Train ``loss`` from data that ``policy`` collects in ``make_env(seed)``.
+
+    Args:
+        make_env: builds the training env from a seed (called again on resume, with a new
+            seed, so resumed runs do not replay the same noise).
+        policy: the module the collector runs (the actor, or e.g. a guide/student switch).
+        loss: a LossModule whose ``loss*`` outputs are summed.
+        optimizer, target_updater: updated after every gradient step.
+        replay: a replay buffer with ``extend``, ``sample`` and ``__len__`` (or ``ready``).
+        schedule: see :class:`Schedule`.
+        run_dir: where logs and the checkpoint go.
+        seed: the run's seed.
+        logger: a :class:`RunLogger`.
+        evaluate: optional ``evaluate(episodes) -> dict`` run every ``eval_every`` frames.
+        eval_episodes: episodes of each periodic evaluation.
+        extra_state: more objects with ``state_dict``/``load_state_dict`` to checkpoint.
+        progress: show a tqdm bar.
+        postfix: loss-output keys shown in the bar, as ``{label: key}``.
+    """
+
+    make_env: Callable[[int], EnvBase]
+    policy: Callable
+    loss: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    target_updater: object
+    replay: object
+    schedule: Schedule
+    run_dir: str
+    seed: int
+    logger: RunLogger
+    evaluate: Callable[[int], dict] | None = None
+    eval_episodes: int = 10
+    extra_state: dict = field(default_factory=dict)
+    progress: bool = True
+    postfix: dict = field(default_factory=lambda: {"ω": "safety_weight"})
+
+    def __post_init__(self):
+        self.checkpointer = Checkpointer(self.run_dir)
+        self.frames = 0
+        self.updates = 0
+        self.resumes = 0
+        self.recent_returns: deque = deque(maxlen=20)
+        self.recent_costs: deque = deque(maxlen=20)
+        self.episodes = 0
+
+    # -- checkpoints ---------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "frames": self.frames,
+            "updates": self.updates,
+            "resumes": self.resumes,
+            "episodes": self.episodes,
+            "recent_returns": list(self.recent_returns),
+            "recent_costs": list(self.recent_costs),
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "replay": self.replay.state_dict(),
+            "extra": {k: v.state_dict() for k, v in self.extra_state.items()},
+        }
+
+    def save_checkpoint(self):
+        return self.checkpointer.save(self.state_dict())
+
+    def load_checkpoint(self) -> int:
+        """Restore the last checkpoint; returns its frame count."""
+        state = self.checkpointer.load()
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.replay.load_state_dict(state["replay"])
+        for k, v in self.extra_state.items():
+            v.load_state_dict(state["extra"][k])
+        self.frames, self.updates = state["frames"], state["updates"]
+        self.resumes = state["resumes"] + 1
+        self.episodes = state["episodes"]
+        self.recent_returns.extend(state["recent_returns"])
+        self.recent_costs.extend(state["recent_costs"])
+        return self.frames
+
+    # -- loop ------------------------------------------------------------------------------
+    def _ready(self) -> bool:
+        ready = getattr(self.replay, "ready", None)
+        if callable(ready):
+            return bool(ready())
+        return len(self.replay) >= self.schedule.batch_size
+
+    def _record_episodes(self, batch: TensorDictBase) -> None:
+        nxt = batch.get("next")
+        done = nxt.get("done").reshape(-1)
+        if not bool(done.any()):
+            return
+        ret = nxt.get("episode_reward", None)
+        cost = nxt.get(EPISODE_COST_KEY, None)
+        if ret is not None:
+            self.recent_returns.extend(ret.reshape(done.shape[0], -1).sum(-1)[done].tolist())
+        if cost is not None:
+            self.recent_costs.extend(cost.reshape(done.shape[0], -1).sum(-1)[done].tolist())
+        self.episodes += int(done.sum())
+
+    def _update(self) -> dict:
+        totals: dict[str, torch.Tensor] = {}
+        for _ in range(self.schedule.updates_per_batch):
+            sample = self.replay.sample()
+            losses = self.loss(sample)
+            total = sum_losses(losses)
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            self.optimizer.step()
+            self.target_updater.step()
+            self.updates += 1
+            for k, v in losses.items():
+                v = v.detach()
+                totals[k] = totals[k] + v if k in totals else v
+        n = max(1, self.schedule.updates_per_batch)
+        return {k: (v / n).item() for k, v in totals.items()}
+
+    def train(self, resume: bool = False) -> "OffPolicyTrainer":
+        s = self.schedule
+        if resume:
+            self.load_checkpoint()
+        remaining = s.total_frames - self.frames
+        if remaining <= 0:
+            return self
+        env = self.make_env(self.seed + 7919 * self.resumes)
+        collector = Collector(
+            env,
+            self.policy,
+            frames_per_batch=s.frames_per_batch,
+            total_frames=remaining,
+            init_random_frames=max(0, s.init_random_frames - self.frames),
+        )
+        bar = tqdm(total=s.total_frames, initial=self.frames, disable=not self.progress, dynamic_ncols=True,
+                   desc="train")
+        last_log = self.frames // s.log_every
+        last_eval = self.frames // s.eval_every if s.eval_every else 0
+        last_ckpt = self.frames // s.checkpoint_every if s.checkpoint_every else 0
+        window: dict[str, float] = {}
+        try:
+            for batch in collector:
+                n = batch.numel()
+                self.frames += n
+                bar.update(n)
+                self.replay.extend(batch.reshape(-1))
+                self._record_episodes(batch)
+                if self.frames >= s.update_after and self._ready():
+                    window = self._update()
+                if self.frames // s.log_every > last_log or self.frames >= s.total_frames:
+                    last_log = self.frames // s.log_every
+                    self._log(window)
+                    bar.set_postfix(self._postfix(window), refresh=False)
+                if s.eval_every and self.evaluate is not None and self.frames // s.eval_every > last_eval:
+                    last_eval = self.frames // s.eval_every
+                    metrics = self.evaluate(self.eval_episodes)
+                    self.logger.log(self.frames, {f"eval/{k}": v for k, v in metrics.items()})
+                if s.checkpoint_every and self.frames // s.checkpoint_every > last_ckpt:
+                    last_ckpt = self.frames // s.checkpoint_every
+                    self.save_checkpoint()
+        finally:
+            collector.shutdown()
+            bar.close()
+        self.save_checkpoint()
+        return self
+
+    def _episode_stats(self) -> dict:
+        mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
+        return {
+            "train/episode_return": mean(self.recent_returns),
+            "train/episode_cost": mean(self.recent_costs),
+            "train/episodes": float(self.episodes),
+            "train/updates": float(self.updates),
+        }
+
+    def _log(self, window: dict) -> None:
+        self.logger.log(self.frames, {**self._episode_stats(), **{f"train/{k}": v for k, v in window.items()}})
+
+    def _postfix(self, window: dict) -> dict:
+        stats = self._episode_stats()
+        out = {"return": f"{stats['train/episode_return']:.2f}", "cost": f"{stats['train/episode_cost']:.2f}"}
+        for label, key in self.postfix.items():
+            if key in window:
+                out[label] = f"{window[key]:.3f}"
+        return out
