@@ -52,3 +52,14 @@ def test_bad_settings():
         MixtureReplay(10, student_fraction=1.5)
     with pytest.raises(KeyError, match="guide_acted"):
         MixtureReplay(10).extend(TensorDict({"x": torch.zeros(3)}, [3]))
+
+
+def test_default_batch_size_and_state_round_trip():
+    replay = MixtureReplay(capacity=100, batch_size=8)
+    replay.extend(batch([True] * 10 + [False] * 10))
+    assert replay.ready() and replay.sample().shape == (8,)
+    copy = MixtureReplay(capacity=100, batch_size=8)
+    copy.load_state_dict(replay.state_dict())
+    assert len(copy.student) == 10 and len(copy.guide) == 10
+    with pytest.raises(ValueError, match="batch_size"):
+        MixtureReplay(10).sample()

@@ -122,3 +122,9 @@ def test_importance_ratios_weight_critic_and_actor_losses():
     b["importance_ratio"] = torch.zeros(32, 1)
     out = loss(b)
     assert out["loss_qvalue"].item() == 0.0 and out["loss_cost"].item() == 0.0
+
+
+def test_decreg_decays_with_gradient_steps():
+    loss = make_loss("decreg", kl_weight=1.0, decay_updates=4)
+    weights = [loss(toy_batch(8))["kl_weight"].item() for _ in range(6)]
+    assert weights == pytest.approx([1.0, 0.75, 0.5, 0.25, 0.0, 0.0])

@@ -202,3 +202,15 @@ def test_bad_settings_are_rejected():
     policy = make_policy("control_switch")
     with pytest.raises(KeyError, match="guide_observation"):
         policy(TensorDict({"observation": torch.zeros(2, 3), "cost": torch.zeros(2, 1)}, [2]))
+
+
+def test_linear_decay_anneals_itself_every_n_frames():
+    env = make_env((99, 99), horizon=5)
+    policy = make_policy("linear_decay", p_guide=1.0, p_stepwise=1.0, decay_rate=0.5, decay_every=20)
+    data = collect(policy, env, frames=40, frames_per_batch=40)
+    acted = data["guide_acted"][..., 0]
+    # The collector probes the policy once when it is built (2 frames), so P_pi falls to 0.5
+    # after 9 collected steps of 2 worlds and to 0 after 19.
+    assert int(policy.frames) == 42
+    assert acted[:, :9].all()
+    assert policy.p_guide.item() == 0.0

@@ -27,14 +27,26 @@ class MixtureReplay:
         student_fraction: :math:`P_{\\mathcal D^\\circ}`, the share of every batch drawn from the
             student's buffer (0.75).
         split_key: the bool entry telling which policy acted (``"guide_acted"``).
+        batch_size: the default batch size of :meth:`sample` and :meth:`ready` (so the buffer can
+            stand in for a torchrl replay buffer in a training loop).
         device: the storage device.
     """
 
-    def __init__(self, capacity: int, student_fraction: float = 0.75, split_key=GUIDE_ACTED_KEY, device="cpu"):
+    def __init__(
+        self,
+        capacity: int,
+        student_fraction: float = 0.75,
+        split_key=GUIDE_ACTED_KEY,
+        batch_size: int | None = None,
+        device="cpu",
+    ):
         if int(capacity) < 1:
             raise ValueError(f"capacity={capacity} is not allowed: it must be >= 1.")
         if not 0.0 <= student_fraction <= 1.0:
             raise ValueError(f"student_fraction={student_fraction} is not allowed: it lies in [0, 1].")
+        if batch_size is not None and int(batch_size) < 1:
+            raise ValueError(f"batch_size={batch_size} is not allowed: it must be >= 1.")
+        self.batch_size = None if batch_size is None else int(batch_size)
         self.capacity = int(capacity)
         self.student_fraction = float(student_fraction)
         self.split_key = split_key
@@ -65,13 +77,20 @@ class MixtureReplay:
     def __len__(self) -> int:
         return len(self.student) + len(self.guide)
 
-    def ready(self, batch_size: int) -> bool:
+    def _batch(self, batch_size: int | None) -> int:
+        batch_size = self.batch_size if batch_size is None else batch_size
+        if batch_size is None:
+            raise ValueError("MixtureReplay: give batch_size here or when building the buffer.")
+        return int(batch_size)
+
+    def ready(self, batch_size: int | None = None) -> bool:
         """True once both buffers hold at least ``batch_size`` samples (updates may start)."""
+        batch_size = self._batch(batch_size)
         return len(self.student) >= batch_size and len(self.guide) >= batch_size
 
-    def sample(self, batch_size: int) -> TensorDictBase:
-        """A batch of exactly ``round(P·B)`` student and ``B - round(P·B)`` guide samples (student first)."""
-        n_student, n_guide = self.split_counts(batch_size)
+    def sample(self, batch_size: int | None = None) -> TensorDictBase:
+        """A batch of exactly ``⌊P·B + 1/2⌋`` student and the rest guide samples (student first)."""
+        n_student, n_guide = self.split_counts(self._batch(batch_size))
         for name, n, buf in (("student", n_student, self.student), ("guide", n_guide, self.guide)):
             if n and len(buf) == 0:
                 raise RuntimeError(f"MixtureReplay: the {name} buffer is empty; check ready(batch_size) first.")
@@ -81,3 +100,10 @@ class MixtureReplay:
         if n_guide:
             parts.append(self.guide.sample(n_guide))
         return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
+
+    def state_dict(self) -> dict:
+        return {"student": self.student.state_dict(), "guide": self.guide.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.student.load_state_dict(state["student"])
+        self.guide.load_state_dict(state["guide"])

@@ -125,6 +125,9 @@ class GuideStudentPolicy(TensorDictModuleBase):
         p_guide: initial :math:`P_\pi` (linear-decay), 1.
         p_stepwise: initial :math:`P_{wise}` (linear-decay), 1.
         decay_rate: :math:`\nu`, subtracted from both by :meth:`decay` (linear-decay).
+        decay_every: if set, the policy calls :meth:`decay` itself each time it has acted for
+            this many more env frames (one "iteration" of Algorithm 5), so a plain
+            ``Collector`` loop anneals it; the frame count is a buffer (saved with the state).
         guide_observation_key: where the guide's observation :math:`\Xi(s)` is read.
         cost_key: the per-step cost entry; the control-switch reads the previous step's cost at
             the root (it is an observation entry, so ``step_mdp`` carries it there).
@@ -141,6 +144,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
         p_guide: float = 1.0,
         p_stepwise: float = 1.0,
         decay_rate: float = 0.0,
+        decay_every: int | None = None,
         guide_observation_key=GUIDE_OBSERVATION_KEY,
         cost_key=COST_KEY,
         action_key="action",
@@ -157,6 +161,8 @@ class GuideStudentPolicy(TensorDictModuleBase):
                 raise ValueError(f"{name}={value} is not allowed: a probability lies in [0, 1].")
         if not 0.0 <= decay_rate <= 1.0:
             raise ValueError(f"decay_rate={decay_rate} is not allowed: it lies in [0, 1].")
+        if decay_every is not None and int(decay_every) < 1:
+            raise ValueError(f"decay_every={decay_every} is not allowed: it must be a positive frame count or None.")
         guide_in = list(guide.in_keys)
         if len(guide_in) != 1:
             raise ValueError(
@@ -175,6 +181,8 @@ class GuideStudentPolicy(TensorDictModuleBase):
         self.eps = float(eps)
         self.register_buffer("p_guide", torch.tensor(float(p_guide)))
         self.register_buffer("p_stepwise", torch.tensor(float(p_stepwise)))
+        self.decay_every = None if decay_every is None else int(decay_every)
+        self.register_buffer("frames", torch.zeros((), dtype=torch.long))
         self._as_student = False
         self.in_keys = list(dict.fromkeys(
             [*student.in_keys, guide_observation_key, cost_key, IS_INIT_KEY, GUIDE_CONTROL_KEY, STEPWISE_KEY]
@@ -204,6 +212,13 @@ class GuideStudentPolicy(TensorDictModuleBase):
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name}={value} is not allowed: a probability lies in [0, 1].")
             getattr(self, name).fill_(float(value))
+
+    def _count_frames(self, n: int) -> None:
+        before = int(self.frames)
+        self.frames += n
+        if self.decay_every:
+            for _ in range(int(self.frames) // self.decay_every - before // self.decay_every):
+                self.decay()
 
     @contextlib.contextmanager
     def acting_as_student(self):
@@ -286,6 +301,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
             stepwise = self._state(tensordict, STEPWISE_KEY, like)
         else:
             guide, control, stepwise = self._choose(tensordict, like)
+            self._count_frames(guide.numel())
 
         if guide.any():
             g_action, g_lp = tanh_normal_sample(

@@ -51,6 +51,9 @@ class DistillationLoss(WCSACLoss):
         regularization: how the KL weight :math:`w` is set, one of
             ``"sagui"``, ``"fixreg"``, ``"decreg"``, ``"published"``, ``"none"``.
         kl_weight: :math:`w` for ``"fixreg"``, its start value for ``"decreg"``.
+        decay_updates: for ``"decreg"``: if set, the progress :math:`p` is the number of
+            ``forward`` calls (gradient steps) over ``decay_updates``, capped at 1; else it is
+            what :meth:`set_progress` last set.
         guide_log_prob_min: optional lower clip of :math:`r^\diamond` (a guide that is very
             confident elsewhere gives very negative values); ``None`` keeps it as is.
         **kwargs: the other :class:`WCSACLoss` settings.
@@ -78,6 +81,7 @@ class DistillationLoss(WCSACLoss):
         cost_limit,
         regularization: str = "sagui",
         kl_weight: float = 1.0,
+        decay_updates: int | None = None,
         guide_log_prob_min: float | None = None,
         **kwargs,
     ):
@@ -85,7 +89,11 @@ class DistillationLoss(WCSACLoss):
             raise ValueError(f"regularization={regularization!r} is not allowed; allowed: {REGULARIZATIONS}.")
         if kl_weight < 0:
             raise ValueError(f"kl_weight={kl_weight} is not allowed: it must be >= 0.")
+        if decay_updates is not None and int(decay_updates) < 1:
+            raise ValueError(f"decay_updates={decay_updates} is not allowed: it must be a positive count or None.")
         super().__init__(actor_network, qvalue_network, cost_critic, cost_limit, **kwargs)
+        self.decay_updates = None if decay_updates is None else int(decay_updates)
+        self.register_buffer("updates", torch.zeros((), dtype=torch.long))
         self.regularization = regularization
         self.kl_weight_value = float(kl_weight)
         self.guide_log_prob_min = guide_log_prob_min
@@ -142,6 +150,9 @@ class DistillationLoss(WCSACLoss):
         return self.entropy_weight.detach() + self.kl_weight
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.decay_updates is not None:
+            self.progress.fill_(min(1.0, int(self.updates) / self.decay_updates))
+            self.updates += 1
         out = super().forward(tensordict)
         out.set("kl_weight", self.kl_weight)
         if self.regularization != "none":
