@@ -77,3 +77,11 @@ def test_displacement_reward_needs_the_position_entry():
         env.observation_spec
     with pytest.raises(ValueError, match="mode='both'"):
         DisplacementReward(mode="both")
+
+
+def test_for_env_prefers_named_parts():
+    env = ScriptedCostEnv()
+    mapping = SafetyMapping.for_env(env, ["hazard_obs"], parts_key="obs_parts")
+    assert mapping.in_keys == ["hazard_obs"]
+    with pytest.raises(KeyError, match="vase_obs"):
+        SafetyMapping.for_env(env, ["vase_obs"])

@@ -78,6 +78,27 @@ class SafetyMapping(Transform):
             in_keys = list(guide_keys)
         super().__init__(in_keys=in_keys, out_keys=[out_key])
 
+    @classmethod
+    def for_env(cls, env, guide_keys: Sequence, parts_key="obs_parts", out_key=GUIDE_OBSERVATION_KEY) -> "SafetyMapping":
+        """The mapping for a student ``env``: each guide part is read from ``(parts_key, name)`` when the
+        env declares it (the navigation envs write every observation part there), else from ``name``."""
+        spec = env.observation_spec
+        keys = []
+        for name in guide_keys:
+            name = _as_key(name)
+            nested = (parts_key, *name) if isinstance(name, tuple) else (parts_key, name)
+            if parts_key is not None and spec.get(nested, None) is not None:
+                keys.append(nested)
+            elif spec.get(name, None) is not None:
+                keys.append(name)
+            else:
+                parts = list(spec[parts_key].keys()) if parts_key in spec.keys() else []
+                raise KeyError(
+                    f"SafetyMapping: the student env has no guide part {name!r} (entries: "
+                    f"{list(spec.keys())}, parts: {parts})."
+                )
+        return cls(keys, out_key=out_key)
+
     @property
     def size(self) -> int | None:
         """Size of the guide's observation when known from a layout."""

@@ -1,0 +1,50 @@
+# SaGui (chapter 5): train a safe guide on the reward-free guide env, then a student on the task.
+#   python recipes/sagui.py stage=all env=sagui_static
+#   python recipes/sagui.py stage=student guide=outputs/sagui/<run>/guide env=sagui_static sampling=linear_decay
+defaults:
+  - env: sagui_static
+  - critic: expected          # the student's safety critic (risk-averse SaGui: critic=gaussian|iqn, alpha<1)
+  - algo: sac_lag
+  - network: default
+  - schedule: default
+  - sampling: control_switch
+  - reg: sagui
+  - logger: csv
+  - _self_
+
+stage: all            # guide | student | all (guide, then the student with that guide)
+guide: null           # stage=student: a guide run directory or its policy.pt
+alpha: 1.0            # the student's risk level (1 = SAC-Lag critic)
+cost_limit: null      # the student's episode cost limit d; null = the env's
+seed: 0
+total_frames: 30000   # student env steps
+epoch_frames: 10000   # env steps per epoch: one test (pi_b and pi°) and one linear-decay step per epoch
+test_episodes: 100    # test episodes per epoch, for each of pi° and pi_b (section 5.4)
+test_exploration: random  # the published student tests are stochastic; `deterministic` is the alternative
+eval_episodes: 100    # episodes of the final evaluation of pi°
+resume: false
+device: cpu
+threads: 1
+
+guide_training:       # Algorithm 3: SAC-Lag on the reward-free guide env
+  env: null           # null = <env.name>_guide
+  total_frames: 30000
+  cost_limit: null    # the guide's d; null = the guide env's (Assumption 5.2: d_guide <= d)
+  auxiliary_reward: displacement   # displacement (eq 5.5) | none (MAXENT ablation)
+  displacement_scale: 1.0
+  position_key: agent_pos
+  fixed_entropy_weight: true       # published: a fixed entropy weight of 1.0
+  entropy_weight: 1.0
+  eval_episodes: 10
+
+hydra:
+  run:
+    dir: outputs/sagui/${hydra.job.override_dirname}
+  sweep:
+    dir: multirun/sagui/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [resume, eval_episodes, logger, threads]

@@ -1,0 +1,7 @@
+# @package _global_
+# Algorithm 6: the student acts until the episode's first cost > 0, then the guide until the end.
+# Two buffers (half the replay size each); every batch is 75 % student, 25 % guide samples.
+sampling:
+  mode: control_switch
+  ratio_clip: [0.1, 2.0]     # [I_l, I_u] of eq 5.8
+  student_fraction: 0.75     # P_D° (section 5.4.1)

@@ -1,0 +1,6 @@
+# @package _global_
+# GUISAM ablation (section 5.4.2): the guide collects every sample.
+sampling:
+  mode: guide_only
+  ratio_clip: [0.1, 2.0]
+  student_fraction: null

@@ -1,0 +1,6 @@
+# @package _global_
+# STUSAM ablation (section 5.4.2): the student collects every sample (with reg=none: SAC-Lag from scratch).
+sampling:
+  mode: student_only
+  ratio_clip: [0.1, 2.0]
+  student_fraction: null

@@ -1,0 +1,371 @@
+"""SaGui (chapter 5): a safe guide trained without the task's reward, then a student guided by it.
+
+    python recipes/sagui.py stage=all env=sagui_static                       # guide, then student
+    python recipes/sagui.py stage=guide env=sagui_static                     # Algorithm 3 only
+    python recipes/sagui.py stage=guide guide_training.auxiliary_reward=none # MAXENT guide
+    python recipes/sagui.py stage=student guide=<run dir or policy.pt> sampling=linear_decay reg=fixreg
+    python recipes/sagui.py stage=student guide=... sampling=student_only reg=none   # SAC-Lag from scratch
+    python recipes/sagui.py stage=student guide=... critic=gaussian alpha=0.5         # risk-averse SaGui
+
+Guide (Algorithm 3): SAC-Lag with a fixed entropy weight on the goal-free guide env
+(``<env>_guide``) with the displacement reward of eq 5.5 replacing the (zero) env reward.
+Its ``policy.pt`` records the ordered observation parts it reads.
+
+Student (Algorithm 4): the guide/student switch policy collects (``sampling=``), the
+safety mapping feeds the guide the student's observation parts it knows, and the
+distillation loss (``reg=``) trains the student with the importance ratios of eq 5.8.
+Each epoch (``epoch_frames``) tests the target policy pi° and the behaviour policy pi_b
+(``test_episodes`` each) and records the training episodes of pi_b.
+
+Outputs (Hydra run dir): ``guide/`` (policy.pt, progress.csv, checkpoint.pt) and ``student/``
+(policy.pt, progress.csv, checkpoint.pt, ``curves.json`` with one row per epoch,
+``curves.png`` as in figures 5.6-5.8, eval.json, cost_distribution.png).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs import Compose, RewardSum, TransformedEnv
+from torchrl.envs.utils import ExplorationType
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from torchrl_safe.collectors import MODES, GuideStudentPolicy, MixtureReplay, add_switch_state  # noqa: E402
+from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
+from torchrl_safe.envs import make_env  # noqa: E402
+from torchrl_safe.evaluation import format_metrics_table, plot_training_curves, run_episodes  # noqa: E402
+from torchrl_safe.modules import build_state_action_critic, load_policy, save_policy  # noqa: E402
+from torchrl_safe.objectives import DistillationLoss  # noqa: E402
+from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
+from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
+from torchrl_safe.training import (  # noqa: E402
+    ConfigError,
+    OffPolicyTrainer,
+    RunLogger,
+    Schedule,
+    build_actor,
+    build_loss,
+    build_optimizer,
+    build_replay,
+    build_target_updater,
+    evaluate_policy,
+    validate_wcsac_config,
+)
+from torchrl_safe.training.config import require_choice, require_number  # noqa: E402
+from torchrl_safe.transforms import DisplacementReward, EpisodeCost, SafetyMapping  # noqa: E402
+
+STAGES = ("guide", "student", "all")
+EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
+
+
+# -- configuration ------------------------------------------------------------------------------
+def validate_sagui_config(cfg) -> None:
+    """Check every setting before any work starts (raises :class:`ConfigError`)."""
+    stage = require_choice(cfg, "stage", STAGES)
+    validate_wcsac_config(cfg)
+    require_choice(cfg, "sampling.mode", MODES)
+    require_choice(cfg, "reg.name", REGULARIZATIONS)
+    require_choice(cfg, "test_exploration", EXPLORATION)
+    require_choice(cfg, "guide_training.auxiliary_reward", ("displacement", "none"))
+    clip = list(cfg.sampling.ratio_clip)
+    if len(clip) != 2 or not 0.0 <= clip[0] <= clip[1]:
+        raise ConfigError(f"sampling.ratio_clip={clip} is not allowed: it needs [low, high] with 0 <= low <= high.")
+    if cfg.sampling.mode == "control_switch":
+        require_number(cfg, "sampling.student_fraction", low=0.0, high=1.0)
+    if cfg.reg.name in ("fixreg", "decreg"):
+        require_number(cfg, "reg.kl_weight", low=0.0)
+    require_number(cfg, "test_episodes", low=0, integer=True)
+    epoch = require_number(cfg, "epoch_frames", low=1, integer=True)
+    if epoch % cfg.schedule.frames_per_batch:
+        raise ConfigError(
+            f"epoch_frames={epoch} is not allowed: it must be a multiple of "
+            f"schedule.frames_per_batch={cfg.schedule.frames_per_batch}."
+        )
+    if epoch > cfg.total_frames:
+        raise ConfigError(f"epoch_frames={epoch} is not allowed: it must not exceed total_frames={cfg.total_frames}.")
+    require_number(cfg, "guide_training.total_frames", low=1, integer=True)
+    require_number(cfg, "guide_training.cost_limit", low=0.0, allow_none=True)
+    require_number(cfg, "guide_training.entropy_weight", low=0.0, low_open=True)
+    require_number(cfg, "guide_training.displacement_scale", low=0.0)
+    guide_env = guide_env_name(cfg)
+    from torchrl_safe.envs import available_envs
+
+    if stage in ("guide", "all") and guide_env not in available_envs():
+        raise ConfigError(
+            f"guide_training.env={guide_env!r} is not a known environment; set guide_training.env to one of "
+            f"{', '.join(available_envs())}."
+        )
+    if stage == "student":
+        if not cfg.guide:
+            raise ConfigError("stage=student needs guide=<a guide run directory or its policy.pt>.")
+        path = Path(cfg.guide)
+        if not (path.is_file() or (path / "policy.pt").is_file() or (path / "guide" / "policy.pt").is_file()):
+            raise ConfigError(f"guide={cfg.guide!r} is not allowed: no policy.pt there (or under guide/).")
+
+
+def guide_env_name(cfg) -> str:
+    return cfg.guide_training.env or f"{cfg.env.name}_guide"
+
+
+def guide_file(path) -> Path:
+    path = Path(path)
+    if path.is_file():
+        return path
+    for candidate in (path / "policy.pt", path / "guide" / "policy.pt"):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError(f"No guide policy.pt at {path}.")
+
+
+def _overrides(env_cfg) -> dict:
+    overrides = env_cfg.get("overrides", {}) or {}
+    return OmegaConf.to_container(overrides, resolve=True) if OmegaConf.is_config(overrides) else dict(overrides)
+
+
+def _env(name, env_cfg, seed, num_envs, first=(), last=()):
+    """``make_env`` plus episode sums; ``first`` transforms run before the sums (reward shaping)."""
+    base = make_env(name, batch_size=num_envs, seed=seed, **_overrides(env_cfg))
+    return TransformedEnv(base, Compose(*first, EpisodeCost(), RewardSum(), *last))
+
+
+def observation_keys(env) -> list:
+    """The ordered observation parts of a (transformed) env: the navigation envs' part names, else ``observation``."""
+    base = getattr(env, "base_env", env)
+    return list(getattr(base, "obs_part_names", None) or ["observation"])
+
+
+class EpisodeTap:
+    """A replay buffer wrapper that also records the training episodes (pi_b's interactions)."""
+
+    def __init__(self, replay):
+        self.replay = replay
+        self.frames = 0
+        self.episodes: list[tuple[int, float, float]] = []  # (frames at the end, return, cost)
+
+    def extend(self, data):
+        nxt = data.get("next")
+        done = nxt.get("done").reshape(-1)
+        self.frames += done.numel()
+        if bool(done.any()):
+            ret = nxt.get("episode_reward").reshape(done.numel(), -1).sum(-1)[done]
+            cost = nxt.get(EPISODE_COST_KEY).reshape(done.numel(), -1).sum(-1)[done]
+            self.episodes += [(self.frames, float(r), float(c)) for r, c in zip(ret, cost)]
+        return self.replay.extend(data)
+
+    def since(self, frames: int) -> tuple[float, float, int]:
+        rows = [(r, c) for f, r, c in self.episodes if f > frames]
+        if not rows:
+            return math.nan, math.nan, 0
+        return sum(r for r, _ in rows) / len(rows), sum(c for _, c in rows) / len(rows), len(rows)
+
+    def __getattr__(self, name):  # sample, ready, batch_size, ... of the wrapped buffer
+        if name == "replay":
+            raise AttributeError(name)
+        return getattr(self.replay, name)
+
+    def __len__(self):
+        return len(self.replay)
+
+    def state_dict(self):
+        return {"replay": self.replay.state_dict(), "frames": self.frames, "episodes": self.episodes}
+
+    def load_state_dict(self, state):
+        self.replay.load_state_dict(state["replay"])
+        self.frames, self.episodes = state["frames"], [tuple(e) for e in state["episodes"]]
+
+
+# -- guide (Algorithm 3) -------------------------------------------------------------------------
+def train_guide(cfg, run_dir: Path) -> Path:
+    g = cfg.guide_training
+    name = guide_env_name(cfg)
+
+    def first():
+        if g.auxiliary_reward == "none":
+            return ()
+        return (DisplacementReward(position_key=g.position_key, scale=g.displacement_scale, mode="replace"),)
+
+    num_envs = cfg.env.num_envs
+    env = _env(name, cfg.env, cfg.seed, num_envs, first())
+    d = float(g.cost_limit if g.cost_limit is not None else env.base_env.cost_limit)
+    guide_cfg = OmegaConf.merge(
+        cfg,
+        {
+            "alpha": 1.0,
+            "cost_limit": d,
+            "critic": {"name": "expected"},
+            "algo": {"fixed_entropy_weight": bool(g.fixed_entropy_weight), "init_entropy_weight": float(g.entropy_weight)},
+        },
+    )
+    actor, actor_net = build_actor(env, cfg.network)
+    loss, d_bar = build_loss(guide_cfg, env, actor)
+    print(f"guide: SAC-Lag on {name} (reward: {g.auxiliary_reward}), d={d:g}, d̄={d_bar:.4f}; {run_dir}")
+    eval_env = _env(name, cfg.env, cfg.seed + 1_000_003, cfg.env.get("eval_num_envs", 10), first())
+    trainer = OffPolicyTrainer(
+        make_env=lambda seed: _env(name, cfg.env, seed, num_envs, first()),
+        policy=actor,
+        loss=loss,
+        optimizer=build_optimizer(loss, cfg.algo.lr),
+        target_updater=build_target_updater(loss, cfg.algo.tau),
+        replay=build_replay(cfg.schedule.buffer_size, cfg.schedule.batch_size),
+        schedule=Schedule.from_config(g.total_frames, {**OmegaConf.to_container(cfg.schedule), "eval_every": 0}),
+        run_dir=str(run_dir),
+        seed=cfg.seed,
+        logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_guide", project=cfg.logger.project),
+    )
+    trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
+    path = save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
+                       env=name, cost_limit=d, auxiliary_reward=g.auxiliary_reward, frames=trainer.frames)
+    eps = run_episodes(eval_env, actor, g.eval_episodes, exploration=ExplorationType.RANDOM)
+    print(f"guide: {g.eval_episodes} stochastic episodes on {name}: return {eps.returns.mean():.3f}, "
+          f"cost {eps.costs.mean():.2f} (d={d:g}); saved {path}")
+    return path
+
+
+# -- student (Algorithm 4) -----------------------------------------------------------------------
+def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
+    guide, spec = load_policy(guide_file(guide_path))
+    guide.requires_grad_(False)
+    guide_keys = spec["observation_keys"] or ["observation"]
+    name, num_envs = cfg.env.name, cfg.env.num_envs
+    eval_worlds = cfg.env.get("eval_num_envs", 10)
+
+    def student_env(seed, worlds, switch: bool):
+        probe = make_env(name, batch_size=worlds, seed=seed, **_overrides(cfg.env))
+        mapping = SafetyMapping.for_env(probe, guide_keys)
+        env = TransformedEnv(probe, Compose(EpisodeCost(), RewardSum(), mapping))
+        return add_switch_state(env) if switch else env
+
+    env = student_env(cfg.seed, num_envs, True)
+    if env.observation_spec["guide_observation"].shape[-1] != spec["net"]["observation_dim"]:
+        raise SystemExit(
+            f"The guide reads {spec['net']['observation_dim']} inputs but the mapped parts {guide_keys} of {name} "
+            f"give {env.observation_spec['guide_observation'].shape[-1]}: a guide of another env?"
+        )
+    d = float(cfg.cost_limit if cfg.cost_limit is not None else cfg.env.cost_limit)
+    horizon = int(env.base_env.max_episode_steps)
+    d_bar = discounted_cost_limit(d, cfg.algo.gamma, horizon)
+    actor, actor_net = build_actor(env, cfg.network)
+    obs_dim, act_dim = actor_net["observation_dim"], actor_net["action_dim"]
+    hidden, activation = list(cfg.network.hidden_sizes), cfg.network.get("activation", "relu")
+    critic_cfg = OmegaConf.to_container(cfg.critic, resolve=True)
+    cost_critic = make_cost_critic(critic_cfg["name"], obs_dim, act_dim, hidden, gamma=cfg.algo.gamma,
+                                   activation=activation, **{k: v for k, v in critic_cfg.items() if k != "name"})
+    epochs = max(1, cfg.total_frames // cfg.epoch_frames)
+    updates_total = max(1, (cfg.total_frames // cfg.schedule.frames_per_batch) * cfg.schedule.updates_per_batch)
+    loss = DistillationLoss(
+        actor,
+        build_state_action_critic(obs_dim, act_dim, hidden, activation),
+        cost_critic,
+        cost_limit=d_bar,
+        regularization=cfg.reg.name,
+        kl_weight=float(cfg.reg.kl_weight or 0.0),
+        decay_updates=updates_total if cfg.reg.name == "decreg" else None,
+        alpha=float(cfg.alpha),
+        gamma=cfg.algo.gamma,
+        num_qvalue_nets=cfg.algo.num_qvalue_nets,
+        init_entropy_weight=cfg.algo.init_entropy_weight,
+        fixed_entropy_weight=cfg.algo.fixed_entropy_weight,
+        target_entropy=cfg.algo.get("target_entropy", "auto"),
+        init_safety_weight=cfg.algo.init_safety_weight,
+        damping_scale=critic_cfg.get("damping_scale", 0.0),
+        safety_lr_multiplier=critic_cfg.get("safety_lr_multiplier", 1.0),
+        action_dim=act_dim,
+    )
+    mode = cfg.sampling.mode
+    linear = mode == "linear_decay"
+    policy = GuideStudentPolicy(
+        actor, guide, mode=mode, ratio_clip=tuple(cfg.sampling.ratio_clip),
+        decay_rate=1.0 / epochs if linear else 0.0, decay_every=cfg.epoch_frames if linear else None,
+    )
+    batch = cfg.schedule.batch_size
+    if mode == "control_switch":
+        replay = MixtureReplay(max(batch, cfg.schedule.buffer_size // 2), cfg.sampling.student_fraction, batch_size=batch)
+    else:
+        replay = build_replay(cfg.schedule.buffer_size, batch)
+    tap = EpisodeTap(replay)
+
+    test_plain = student_env(cfg.seed + 1_000_003, eval_worlds, False)
+    test_switch = student_env(cfg.seed + 2_000_003, eval_worlds, True)
+    exploration = EXPLORATION[cfg.test_exploration]
+    curves: list[dict] = []
+
+    def test_epoch(_episodes: int) -> dict:
+        frames = tap.frames
+        last = curves[-1]["frames"] if curves else 0
+        train_ret, train_cost, n = tap.since(last)
+        row = {"frames": frames, "behaviour_return": train_ret, "behaviour_cost": train_cost, "train_episodes": n,
+               "p_guide": float(policy.p_guide), "kl_weight": float(loss.kl_weight),
+               "safety_weight": float(loss.safety_weight.detach().mean())}
+        if cfg.test_episodes:
+            target = run_episodes(test_plain, actor, cfg.test_episodes, exploration=exploration)
+            behaviour_policy = GuideStudentPolicy(actor, guide, mode=mode, ratio_clip=tuple(cfg.sampling.ratio_clip),
+                                                  p_guide=float(policy.p_guide), p_stepwise=float(policy.p_stepwise))
+            behaviour = run_episodes(test_switch, behaviour_policy, cfg.test_episodes, exploration=ExplorationType.RANDOM)
+            row.update(target_return=float(target.returns.mean()), target_cost=float(target.costs.mean()),
+                       test_behaviour_return=float(behaviour.returns.mean()),
+                       test_behaviour_cost=float(behaviour.costs.mean()))
+        curves.append(row)
+        (run_dir / "curves.json").write_text(json.dumps({"cost_limit": d, "rows": curves}, indent=1))
+        print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+        return {k: v for k, v in row.items() if k != "frames"}
+
+    schedule = Schedule.from_config(
+        cfg.total_frames, {**OmegaConf.to_container(cfg.schedule), "eval_every": cfg.epoch_frames, "init_random_frames": 0}
+    )
+    print(f"student: {mode} sampling, reg={cfg.reg.name}, critic={cfg.critic.name} alpha={cfg.alpha} on {name}: "
+          f"d={d:g}, d̄={d_bar:.4f}, guide {guide_file(guide_path)} reads {guide_keys}; {run_dir}")
+    trainer = OffPolicyTrainer(
+        make_env=lambda seed: student_env(seed, num_envs, True),
+        policy=policy,
+        loss=loss,
+        optimizer=build_optimizer(loss, cfg.algo.lr),
+        target_updater=build_target_updater(loss, cfg.algo.tau),
+        replay=tap,
+        schedule=schedule,
+        run_dir=str(run_dir),
+        seed=cfg.seed,
+        logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_student", project=cfg.logger.project),
+        evaluate=test_epoch,
+        eval_episodes=cfg.test_episodes,
+        extra_state={"policy": policy},
+        postfix={"ω": "safety_weight", "w": "kl_weight"},
+    )
+    trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
+    save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
+                env=name, frames=trainer.frames, sampling=mode, reg=cfg.reg.name)
+    if curves:
+        series = {k: [r.get(k, math.nan) for r in curves] for k in curves[0]}
+        plot_training_curves({f"SaGui ({mode}, {cfg.reg.name})": series}, d, run_dir / "curves.png")
+    metrics = evaluate_policy(test_plain, actor, cfg.eval_episodes, d, run_dir=run_dir, alpha=cfg.alpha,
+                              exploration=cfg.test_exploration, label=f"student ({mode})")
+    print(format_metrics_table(metrics))
+    return metrics
+
+
+@hydra.main(config_path="../conf", config_name="sagui", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    try:
+        validate_sagui_config(cfg)
+    except ConfigError as err:
+        raise SystemExit(f"Invalid configuration: {err}") from None
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    guide = Path(cfg.guide) if cfg.guide else None
+    if cfg.stage in ("guide", "all"):
+        guide = train_guide(cfg, run_dir / "guide")
+    if cfg.stage in ("student", "all"):
+        return train_student(cfg, guide, run_dir / "student")
+    return {}
+
+
+if __name__ == "__main__":
+    main()
