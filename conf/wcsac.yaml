@@ -19,7 +19,7 @@ threads: 1            # torch intra-op threads per run (sweeps run several runs 
 
 hydra:
   run:
-    dir: outputs/wcsac/${hydra.job.override_dirname}
+    dir: outputs/wcsac/${run_name:${hydra.job.override_dirname}}
   sweep:
     dir: multirun/wcsac/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.override_dirname}
@@ -27,4 +27,6 @@ hydra:
     chdir: false
     config:
       override_dirname:
+        kv_sep: "-"
+        item_sep: "__"
         exclude_keys: [resume, eval_episodes, logger, threads]

@@ -23,6 +23,7 @@ from omegaconf import DictConfig
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from torchrl_safe.modules import save_policy  # noqa: E402
+from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,

@@ -1,0 +1,6 @@
+sweep_dir: null        # a Hydra multirun directory
+group_out: [seed]      # overrides averaged over (the rest define a setting)
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,71 @@
+"""Summarise a sweep: ``python recipes/aggregate.py sweep_dir=multirun/wcsac/<date>``.
+
+Groups the sweep's finished runs (those with ``eval.json``) by their overrides without the
+seed, and prints mean ± std over seeds of every evaluation metric. Also writes
+``summary.json`` in the sweep directory.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _flat(metrics: dict) -> dict:
+    out = {k: metrics[k] for k in ("expected_return", "expected_cost", "cost_rate", "violation_rate")}
+    out.update({f"cvar_{a}": v for a, v in metrics["cvar"].items()})
+    return out
+
+
+def summarise(sweep_dir: Path, group_out=("seed",)) -> dict:
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for eval_path in sorted(sweep_dir.rglob("eval.json")):
+        run = eval_path.parent
+        overrides_path = run / ".hydra" / "overrides.yaml"
+        overrides = OmegaConf.to_container(OmegaConf.load(overrides_path)) if overrides_path.exists() else []
+        key = ",".join(o for o in overrides if o.split("=")[0] not in group_out) or "(defaults)"
+        groups[key].append(_flat(json.loads(eval_path.read_text())))
+    summary = {}
+    for key, runs in groups.items():
+        stats = {}
+        for metric in runs[0]:
+            vals = [r[metric] for r in runs if metric in r]
+            mean = sum(vals) / len(vals)
+            std = (sum((v - mean) ** 2 for v in vals) / max(1, len(vals) - 1)) ** 0.5 if len(vals) > 1 else 0.0
+            stats[metric] = {"mean": mean, "std": std}
+        summary[key] = {"runs": len(runs), "metrics": stats}
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    if not summary:
+        return "no finished runs (no eval.json) found"
+    metrics = list(next(iter(summary.values()))["metrics"])
+    head = "| setting | runs | " + " | ".join(metrics) + " |"
+    lines = [head, "|" + "---|" * (len(metrics) + 2)]
+    for key, entry in summary.items():
+        cells = [f"{entry['metrics'][m]['mean']:.3f} ± {entry['metrics'][m]['std']:.3f}" for m in metrics]
+        lines.append(f"| {key} | {entry['runs']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+@hydra.main(config_path="../conf", config_name="aggregate", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    sweep_dir = Path(cfg.sweep_dir or "")
+    if not cfg.sweep_dir or not sweep_dir.is_dir():
+        raise SystemExit(f"sweep_dir={cfg.sweep_dir!r} is not a directory: pass the multirun sweep directory.")
+    summary = summarise(sweep_dir, tuple(cfg.group_out))
+    (sweep_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(format_summary(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
