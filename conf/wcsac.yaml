@@ -1,11 +1,11 @@
 # WCSAC / SAC-Lag (chapters 3-4). `python recipes/wcsac.py env=pointgoal critic=iqn alpha=0.5`
 defaults:
-  - env: spy_unimodal
-  - critic: expected
-  - algo: sac_lag
   - network: default
   - schedule: default
+  - critic: expected
+  - algo: sac_lag
   - logger: csv
+  - env: spy_unimodal   # after network/schedule: an env config may set their defaults
   - _self_
 
 alpha: 1.0            # risk level of the CVaR constraint, in (0, 1]; 1 = risk-neutral
@@ -22,7 +22,7 @@ hydra:
     dir: outputs/wcsac/${run_name:${hydra.job.override_dirname}}
   sweep:
     dir: multirun/wcsac/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${run_name:${hydra.job.override_dirname}}
   job:
     chdir: false
     config:

@@ -1,0 +1,60 @@
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from tests.conftest import TINY
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _frames(path: Path):
+    with open(path) as f:
+        return [int(float(r["frames"])) for r in csv.DictReader(f)]
+
+
+def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
+    total = 1500
+    args = [sys.executable, str(REPO / "recipes" / "wcsac.py"), *TINY, f"total_frames={total}",
+            "schedule.updates_per_batch=20", "schedule.checkpoint_every=200", f"hydra.run.dir={tmp_path}"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ckpt = tmp_path / "checkpoint.pt"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if ckpt.exists():
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed: " + proc.stderr.read()[-2000:]
+    time.sleep(0.5)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = torch.load(ckpt, weights_only=False)["frames"]
+    assert 0 < killed_at < total
+    assert not (tmp_path / "eval.json").exists()
+
+    done = subprocess.run(args + ["resume=true"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    state = torch.load(ckpt, weights_only=False)
+    assert state["frames"] == total and state["resumes"] == 1
+    assert state["replay"]["_writer"]["_cursor"] == total  # nothing collected twice or lost
+    # Every log point appears exactly once, in order, across the kill.
+    assert _frames(tmp_path / "progress.csv") == list(range(50, total + 1, 50))
+    scalars = tmp_path / "logs" / "wcsac" / "scalars" / "train" / "episode_return.csv"
+    with open(scalars) as f:
+        steps = [int(float(line.split(",")[0])) for line in f if line.strip()]
+    assert steps == list(range(50, total + 1, 50))
+    metrics = json.loads((tmp_path / "eval.json").read_text())
+    assert metrics["episodes"] == 20 and set(metrics) >= {"expected_cost", "cvar", "expected_return", "cost_rate",
+                                                          "violation_rate", "episodes", "intervals"}
+
+
+def test_resume_without_checkpoint_is_refused(tmp_path):
+    proc = subprocess.run([sys.executable, str(REPO / "recipes" / "wcsac.py"), *TINY, "resume=true",
+                           f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "no checkpoint" in proc.stderr + proc.stdout
