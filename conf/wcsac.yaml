@@ -1,11 +1,11 @@
 # WCSAC / SAC-Lag (chapters 3-4). `python recipes/wcsac.py env=pointgoal critic=iqn alpha=0.5`
 defaults:
-  - env: spy_unimodal
-  - critic: expected
-  - algo: sac_lag
   - network: default
   - schedule: default
+  - critic: expected
+  - algo: sac_lag
   - logger: csv
+  - env: spy_unimodal   # after network/schedule: an env config may set their defaults
   - _self_
 
 alpha: 1.0            # risk level of the CVaR constraint, in (0, 1]; 1 = risk-neutral
@@ -19,12 +19,14 @@ threads: 1            # torch intra-op threads per run (sweeps run several runs 
 
 hydra:
   run:
-    dir: outputs/wcsac/${hydra.job.override_dirname}
+    dir: outputs/wcsac/${run_name:${hydra.job.override_dirname}}
   sweep:
     dir: multirun/wcsac/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${run_name:${hydra.job.override_dirname}}
   job:
     chdir: false
     config:
       override_dirname:
+        kv_sep: "-"
+        item_sep: "__"
         exclude_keys: [resume, eval_episodes, logger, threads]
