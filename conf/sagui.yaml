@@ -39,12 +39,14 @@ guide_training:       # Algorithm 3: SAC-Lag on the reward-free guide env
 
 hydra:
   run:
-    dir: outputs/sagui/${hydra.job.override_dirname}
+    dir: outputs/sagui/${run_name:${hydra.job.override_dirname}}
   sweep:
     dir: multirun/sagui/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${run_name:${hydra.job.override_dirname}}
   job:
     chdir: false
     config:
       override_dirname:
+        kv_sep: "-"
+        item_sep: "__"
         exclude_keys: [resume, eval_episodes, logger, threads]

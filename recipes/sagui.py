@@ -59,6 +59,7 @@ from torchrl_safe.training import (  # noqa: E402
     evaluate_policy,
     validate_wcsac_config,
 )
+from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training.config import require_choice, require_number  # noqa: E402
 from torchrl_safe.transforms import DisplacementReward, EpisodeCost, SafetyMapping  # noqa: E402
 

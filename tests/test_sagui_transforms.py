@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from sagui_toy_envs import ScriptedCostEnv
+from tests.sagui_toy_envs import ScriptedCostEnv
 from torchrl_safe.transforms.displacement_reward import DisplacementReward
 from torchrl_safe.transforms.safety_mapping import SafetyMapping
 

@@ -10,7 +10,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
-from sagui_toy_envs import ScriptedCostEnv
+from tests.sagui_toy_envs import ScriptedCostEnv
 from torchrl_safe.collectors import GuideStudentPolicy, add_switch_state, tanh_normal_log_prob, tanh_normal_sample
 from torchrl_safe.modules import build_tanh_normal_actor
 from torchrl_safe.transforms.safety_mapping import SafetyMapping
