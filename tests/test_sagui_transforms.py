@@ -85,3 +85,27 @@ def test_for_env_prefers_named_parts():
     assert mapping.in_keys == ["hazard_obs"]
     with pytest.raises(KeyError, match="vase_obs"):
         SafetyMapping.for_env(env, ["vase_obs"])
+
+
+def test_mapping_on_the_navigation_student_guide_pair():
+    from torchrl_safe.envs import available_envs, make_env
+
+    if "sagui_static" not in available_envs():
+        pytest.skip("the navigation envs are not installed in this checkout")
+    student = make_env("sagui_static", batch_size=2, seed=0)
+    guide = make_env("sagui_static_guide", batch_size=2, seed=0)
+    guide_keys = list(guide.obs_part_names)
+    assert "goal_lidar" in student.obs_part_names and "goal_lidar" not in guide_keys
+    env = TransformedEnv(student, SafetyMapping.for_env(student, guide_keys))
+    check_env_specs(env)
+    assert env.observation_spec["guide_observation"].shape[-1] == guide.observation_spec["observation"].shape[-1]
+    td = env.rollout(3)
+    obs = td["next", "observation"]
+    # Xi drops the goal lidar and keeps every other part, in the guide's order.
+    expected = torch.cat([obs[..., student.obs_part_slices[k]] for k in guide_keys], -1)
+    assert torch.equal(td["next", "guide_observation"], expected)
+    goal = obs[..., student.obs_part_slices["goal_lidar"]]
+    kept = torch.ones(obs.shape[-1], dtype=torch.bool)
+    kept[student.obs_part_slices["goal_lidar"]] = False
+    assert torch.equal(expected, obs[..., kept])  # the guide's order is the student's minus the goal
+    assert goal.abs().sum() > 0  # the dropped part carries information
