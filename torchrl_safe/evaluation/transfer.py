@@ -197,7 +197,7 @@ def plot_training_curves(curves: Mapping[str, Mapping[str, Sequence]], cost_limi
             x = np.asarray(c["frames"], dtype=float)
             y = np.atleast_2d(np.asarray(c[key], dtype=float))
             mean, std = y.mean(0), y.std(0)
-            ax.plot(x, mean, label=method)
+            ax.plot(x, mean, marker="o", markersize=3, label=method)
             if y.shape[0] > 1:
                 ax.fill_between(x, mean - std, mean + std, alpha=0.2)
         if key.endswith("cost"):
