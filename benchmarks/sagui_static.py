@@ -88,6 +88,7 @@ def main():
     p.add_argument("--jobs", type=int, default=2, help="students trained side by side")
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "benchmarks" / "sagui_static")
     p.add_argument("--guide", type=Path, default=None, help="reuse a trained guide (run dir or policy.pt)")
+    p.add_argument("--report-only", action="store_true", help="only print the table of the runs already in --out")
     a = p.parse_args()
     if a.full:
         a.epochs, a.test_episodes, a.eval_episodes, a.updates_per_batch = 50, 100, 100, 100
@@ -98,6 +99,10 @@ def main():
     out = a.out
     t0 = time.time()
 
+    slugs = dict(zip(METHODS, ("sagui_cs", "sac_lag", "guisam", "stusam")))
+    if a.report_only:
+        report(a, out, {m: out / slug for m, slug in slugs.items()}, a.guide or out / "guide_run" / "guide", 0.0)
+        return
     guide = a.guide
     if guide is None:
         guide_dir = out / "guide_run"
@@ -109,7 +114,7 @@ def main():
 
     print(f"[{time.time() - t0:6.0f}s] training {len(METHODS)} students: {a.epochs} epochs x {a.epoch_frames} frames",
           flush=True)
-    dirs = {m: out / slug for m, slug in zip(METHODS, ("sagui_cs", "sac_lag", "guisam", "stusam"))}
+    dirs = {m: out / slug for m, slug in slugs.items()}
     pending = list(METHODS)
     running: dict = {}
     while pending or running:
