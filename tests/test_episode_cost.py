@@ -126,3 +126,14 @@ def test_episode_cost_needs_a_cost_entry():
 
     with pytest.raises(KeyError, match="declares no 'cost' entry"):
         TransformedEnv(_NoCost(), EpisodeCost()).observation_spec
+
+
+def test_state_average_limit_is_the_mean_discounted_value_of_even_spending():
+    d, g, T = 25.0, 0.99, 100
+    per_step = d / T
+    values = [sum(per_step * g**k for k in range(T - t)) for t in range(T)]
+    assert discounted_cost_limit(d, g, T, mode="state_average") == pytest.approx(sum(values) / T)
+    assert discounted_cost_limit(d, g, T, mode="initial") == pytest.approx(values[0])
+    assert discounted_cost_limit(d, 1.0, T, mode="state_average") == pytest.approx(d * (T + 1) / (2 * T))
+    with pytest.raises(ValueError, match="mode='mid' is not allowed"):
+        discounted_cost_limit(d, g, T, mode="mid")

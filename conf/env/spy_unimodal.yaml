@@ -3,6 +3,10 @@
 env:
   name: spy_unimodal
   cost_limit: 25.0
+  # The critic sees the mission counter and episodes are short (T = 100), so the buffer-averaged
+  # constraint is held to the state-averaged limit (see torchrl_safe.conventions.discounted_cost_limit);
+  # `initial` is the dissertation's formula.
+  cost_limit_mode: state_average
   num_envs: 1
   eval_num_envs: 500
   overrides: {}        # e.g. {n_missions: 99} for the published code's horizon

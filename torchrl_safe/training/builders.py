@@ -81,7 +81,8 @@ def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
     obs_dim, act_dim, _, _ = env_dims(env)
     hidden, activation = list(net_cfg["hidden_sizes"]), net_cfg.get("activation", "relu")
     horizon = int(env.max_episode_steps)
-    d_bar = discounted_cost_limit(episode_cost_limit(cfg), algo["gamma"], horizon)
+    mode = cfg["env"].get("cost_limit_mode", "initial")
+    d_bar = discounted_cost_limit(episode_cost_limit(cfg), algo["gamma"], horizon, mode=mode)
     qvalue = build_state_action_critic(obs_dim, act_dim, hidden, activation)
     target_entropy = algo.get("target_entropy", "auto")
     if algo["name"] == "sac":

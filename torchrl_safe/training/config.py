@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Iterable
 
+from torchrl_safe.conventions import LIMIT_MODES
 from torchrl_safe.envs import available_envs
 
 CRITICS = ("expected", "gaussian", "iqn")
@@ -97,6 +98,8 @@ def validate_wcsac_config(cfg: Any) -> None:
         raise ConfigError(f"alpha={alpha} is not allowed with algo=sac (unconstrained): use algo=sac_lag.")
     require_number(cfg, "cost_limit", low=0.0, allow_none=True)
     require_number(cfg, "env.cost_limit", low=0.0)
+    if cfg["env"].get("cost_limit_mode", "initial") not in LIMIT_MODES:
+        require_choice(cfg, "env.cost_limit_mode", LIMIT_MODES)
     require_number(cfg, "seed", low=0, integer=True)
     require_number(cfg, "eval_episodes", low=1, integer=True)
     require_number(cfg, "algo.lr", low=0.0, low_open=True)
