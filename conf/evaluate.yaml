@@ -1,3 +1,7 @@
+defaults:
+  - override hydra/job_logging: disabled
+  - _self_
+
 run_dir: null          # a finished run directory (holds policy.pt and .hydra/config.yaml)
 episodes: 1000
 seed: 12345            # seed of the evaluation worlds
