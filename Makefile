@@ -17,7 +17,7 @@ $(STAMP): $(PY) pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(PY) recipes/wcsac.py env=spy_unimodal algo=sac_lag critic=expected alpha=1.0 total_frames=6000 eval_episodes=1000
+	$(PY) recipes/wcsac.py env=spy_unimodal algo=sac_lag critic=expected alpha=1.0 total_frames=10000 eval_episodes=1000
 
 test: $(STAMP)
 	$(PY) -m pytest tests
