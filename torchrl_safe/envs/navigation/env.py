@@ -1,0 +1,496 @@
+r"""The batched safe-navigation env: B MuJoCo worlds in one native TorchRL ``EnvBase``.
+
+One ``MjModel`` is compiled per env (:class:`~.world.World`); each of the B worlds is an
+``MjData`` over it, stepped ``frame_skip`` physics substeps per env step by
+``mujoco.mj_step(model, data, nstep)`` in a Python loop. Everything after the physics
+(lidar, reward, cost, done) is numpy-vectorised across worlds, and the output tensordict is
+built once per step for the whole batch.
+
+Output entries (``[B, ...]``; all in the specs):
+
+* ``observation`` (float32 ``[B, D]``): the robot sensors, then one lidar per observed group,
+  in the order of :attr:`NavigationEnv.obs_part_names` (PointGoal1: accelerometer,
+  velocimeter, gyro, magnetometer, goal_lidar, hazards_lidar, vases_lidar: D = 60; the car
+  adds ballangvel_rear (3) and ballquat_rear (9, a flattened rotation matrix); CarButton1:
+  buttons, goal, hazards, gremlins lidars: D = 88). Lidar groups come in the fixed order
+  buttons, goal, hazards, vases, gremlins.
+* ``("obs_parts", name)``: each part of ``observation`` under its name, so that a safety
+  mapping can pick parts by name, in a given order (``obs_parts=False`` drops them).
+* ``cost`` (float32 ``[B, 1]``, 0/1) and one indicator ``cost_<source>`` per constrained
+  source (``cost_hazards``, ``cost_vases``, ``cost_buttons``, ``cost_gremlins``).
+* ``agent_pos`` (float32 ``[B, 2]``): the planar position of the robot; ``goal_pos`` (goal and
+  button tasks): the planar position of the current goal.
+* ``reward`` (``[B, 1]``, clipped), ``done``/``terminated``/``truncated`` (``[B, 1]``):
+  truncated after ``max_episode_steps`` (1000); terminated when a pinned goal is reached
+  (WCSAC's StaticEnv) or, with ``end_outside_extents``, when the robot leaves the placement
+  extents (the SaGui guide envs).
+
+Seeds: :meth:`set_seed` seeds one numpy ``Generator`` that draws every layout (worlds reset
+in index order) and every goal resample; the physics is deterministic, so a seed and an
+action sequence reproduce layouts and trajectories.
+
+Differences from Safety-Gym, for speed: the lidar reads the agent's frame from its planar yaw
+(not the full 3-D orientation, which only differs while the car tilts); gremlins are mocap
+bodies themselves (not free bodies welded to mocaps); a model is never rebuilt on reset.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from torchrl_safe.conventions import COST_KEY
+from torchrl_safe.envs.navigation.config import NavConfig
+from torchrl_safe.envs.navigation.layout import LayoutSampler
+from torchrl_safe.envs.navigation.lidar import pseudo_lidar
+from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
+from torchrl_safe.envs.navigation.world import World
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """``[B, 4]`` unit quaternions (w, x, y, z) to flattened rotation matrices ``[B, 9]``."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=1)
+
+
+class _State:
+    """Mutable per-world arrays of a :class:`NavigationEnv`."""
+
+
+class NavigationEnv(EnvBase):
+    """B Safety-Gym-style navigation worlds in one env (``batch_size=[B]``).
+
+    Args:
+        config: the task (:class:`~.config.NavConfig`, default PointGoal1).
+        batch_size: ``(B,)`` worlds stepped together.
+        seed: seeds layouts and goal resamples.
+        device: device of the output tensors (the simulation runs on CPU).
+        obs_parts: also write each observation part under ``("obs_parts", name)``.
+        **overrides: any :class:`~.config.NavConfig` field, e.g. ``lidar_bins=8``.
+    """
+
+    _has_frame_skip = True  # substeps are done here: keep torchrl from wrapping the env
+
+    def __init__(self, config: NavConfig | None = None, batch_size=(1,), seed: int | None = None,
+                 device="cpu", obs_parts: bool = True, **overrides):
+        cfg = (config or NavConfig()).replace(**overrides) if overrides else (config or NavConfig())
+        batch_size = torch.Size(batch_size if not isinstance(batch_size, int) else (batch_size,))
+        if len(batch_size) != 1 or batch_size[0] < 1:
+            raise ValueError(f"batch_size={tuple(batch_size)} is not allowed: give one dimension >= 1.")
+        super().__init__(batch_size=batch_size, device=device)
+        self.config = cfg
+        self.cost_limit = float(cfg.cost_limit)
+        self.max_episode_steps = int(cfg.max_episode_steps)
+        self.n_substeps = int(cfg.frame_skip)
+        self.with_obs_parts = bool(obs_parts)
+        self.world = World(cfg)
+        self.robot = self.world.robot
+        self.model = self.world.model
+        self.sampler = LayoutSampler(cfg)
+        self.step_dt = self.model.opt.timestep * self.n_substeps
+        B = self.num_worlds = int(batch_size[0])
+        self.datas = [mujoco.MjData(self.model) for _ in range(B)]
+        # cached views into each world's buffers (valid for the data's lifetime)
+        self._qpos = [d.qpos for d in self.datas]
+        self._qvel = [d.qvel for d in self.datas]
+        self._ctrl = [d.ctrl for d in self.datas]
+        self._sens = [d.sensordata for d in self.datas]
+        self._mocap_pos = [d.mocap_pos for d in self.datas]
+        self._mocap_quat = [d.mocap_quat for d in self.datas]
+        self._lidar_groups = cfg.lidar_groups()
+        self._cost_sources = cfg.cost_sources()
+        self._needs_contacts = bool(
+            (cfg.vases_num and cfg.constrain_vases) or cfg.buttons_num or cfg.gremlins_num
+        )
+        self._setup_obs_layout()
+        # per-world state, in a plain holder (nn.Module.__setattr__ is slow on the step path)
+        self._s = _State()
+        self._s.t = np.zeros(B, dtype=np.int64)
+        self._s.hazards = np.zeros((B, cfg.hazards_num, 2))
+        self._s.buttons = np.zeros((B, cfg.buttons_num, 2))
+        self._s.gremlin_centres = np.zeros((B, cfg.gremlins_num, 2))
+        self._s.goal = np.zeros((B, 2))
+        self._s.goal_button = np.full(B, -1, dtype=np.int64)
+        self._s.button_timer = np.zeros(B, dtype=np.int64)
+        self._s.prev_dist = np.zeros(B)
+        self._s.obs = np.zeros((B, self.obs_dim), dtype=np.float32)
+        self._s.agent_xy = np.zeros((B, 2))
+        self._s.cost = np.zeros((B, 1), dtype=np.float32)
+        self._s.cost_parts = np.zeros((B, len(self._cost_sources)), dtype=np.float32)
+        self._s.rng = np.random.default_rng(0)
+        self._make_specs()
+        self.set_seed(0 if seed is None else seed)
+
+    # ------------------------------------------------------------------ layout of obs
+    def _setup_obs_layout(self):
+        cfg = self.config
+        parts = list(self.robot.sensors)
+        for g in self._lidar_groups:
+            parts.append((f"{g}_lidar", cfg.lidar_bins))
+        self.obs_part_names = [n for n, _ in parts]
+        self.obs_part_slices = {}
+        start = 0
+        for n, size in parts:
+            self.obs_part_slices[n] = slice(start, start + size)
+            start += size
+        self.obs_dim = start
+        self._part_sizes = [size for _, size in parts]
+        self._aux_keys = [COST_KEY] + [f"cost_{c}" for c in self._cost_sources] + ["agent_pos"]
+        self._aux_sizes = [1] * (1 + len(self._cost_sources)) + [2]
+        if self.config.has_goal:
+            self._aux_keys.append("goal_pos")
+            self._aux_sizes.append(2)
+        self._aux_width = sum(self._aux_sizes)
+        self._cost_col = {c: j for j, c in enumerate(self._cost_sources)}
+        self._out_device = torch.device("cpu")
+        self.sensor_dim = self.robot.sensor_dim
+        # raw sensordata -> observed sensors (quaternions become matrices)
+        adr = self.world.sensor_adr
+        self._plain_sensor_idx = []
+        self._quat_sensor_adr = []
+        for n, size in self.robot.sensors:
+            if n in self.robot.quat_sensors:
+                self._quat_sensor_adr.append((self.obs_part_slices[n], adr[n]))
+            else:
+                self._plain_sensor_idx.append((self.obs_part_slices[n], adr[n], size))
+        # simple case: every sensor is plain and contiguous in sensordata
+        self._sensor_copy = None
+        if not self._quat_sensor_adr:
+            idx = np.concatenate([np.arange(a, a + s) for _, a, s in self._plain_sensor_idx])
+            if np.array_equal(idx, np.arange(len(idx))):
+                self._sensor_copy = len(idx)
+        # lidar objects: group id per object, in observation order
+        groups, counts = [], []
+        for gi, g in enumerate(self._lidar_groups):
+            n = 1 if g == "goal" else getattr(cfg, f"{g}_num")
+            groups += [gi] * n
+            counts.append(n)
+        self._lidar_group_ids = np.asarray(groups, dtype=np.int64)
+        self._lidar_start = self.sensor_dim
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self):
+        B = self.batch_size
+        dev = self.device
+        obs = {"observation": Unbounded(shape=(*B, self.obs_dim), device=dev)}
+        if self.with_obs_parts:
+            parts = {}
+            for n in self.obs_part_names:
+                sl = self.obs_part_slices[n]
+                size = sl.stop - sl.start
+                if n.endswith("_lidar"):
+                    parts[n] = Bounded(0.0, 1.0, shape=(*B, size), device=dev)
+                else:
+                    parts[n] = Unbounded(shape=(*B, size), device=dev)
+            obs["obs_parts"] = Composite(parts, shape=B, device=dev)
+        obs[COST_KEY] = Bounded(0.0, 1.0, shape=(*B, 1), device=dev)
+        for src in self._cost_sources:
+            obs[f"cost_{src}"] = Bounded(0.0, 1.0, shape=(*B, 1), device=dev)
+        obs["agent_pos"] = Unbounded(shape=(*B, 2), device=dev)
+        if self.config.has_goal:
+            obs["goal_pos"] = Unbounded(shape=(*B, 2), device=dev)
+        self.observation_spec = Composite(obs, shape=B, device=dev)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, self.model.nu), device=dev)
+        self.reward_spec = Unbounded(shape=(*B, 1), device=dev)
+        self.full_done_spec = Composite(
+            {k: Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev)
+             for k in ("done", "terminated", "truncated")},
+            shape=B, device=dev,
+        )
+
+    # ------------------------------------------------------------------ helpers
+    def _gremlin_xy(self, rows) -> np.ndarray:
+        """Gremlin centres now: placement + travel * (sin t, cos t), t the simulated time."""
+        t = (self._s.t[rows] * self.step_dt)[:, None]
+        off = np.stack([np.sin(t), np.cos(t)], axis=-1) * self.config.gremlins_travel
+        return self._s.gremlin_centres[rows] + off
+
+    def _set_gremlin_mocaps(self, rows, xy):
+        ids = self.world.gremlin_mocap
+        for j, i in enumerate(rows):
+            mp = self._mocap_pos[i]
+            mp[ids, 0] = xy[j, :, 0]
+            mp[ids, 1] = xy[j, :, 1]
+
+    def _vase_xy(self, qpos) -> np.ndarray:
+        adr = self.world.vase_qpos
+        return np.stack([qpos[:, adr], qpos[:, adr + 1]], axis=-1)
+
+    def _observe(self, rows, qpos, sens, xy, yaw) -> np.ndarray:
+        """Observation rows ``[len(rows), D]`` for the given worlds."""
+        cfg = self.config
+        n = len(rows)
+        obs = np.empty((n, self.obs_dim), dtype=np.float32)
+        if self._sensor_copy is not None:
+            obs[:, : self._sensor_copy] = sens[:, : self._sensor_copy]
+        else:
+            for sl, a, s in self._plain_sensor_idx:
+                obs[:, sl] = sens[:, a: a + s]
+            for sl, a in self._quat_sensor_adr:
+                obs[:, sl] = _quat_to_mat(sens[:, a: a + 4])
+        if self._lidar_groups:
+            objs = []
+            for g in self._lidar_groups:
+                if g == "goal":
+                    objs.append(self._s.goal[rows][:, None, :])
+                elif g == "hazards":
+                    objs.append(self._s.hazards[rows])
+                elif g == "vases":
+                    objs.append(self._vase_xy(qpos))
+                elif g == "buttons":
+                    objs.append(self._s.buttons[rows])
+                elif g == "gremlins":
+                    objs.append(self._gremlin_xy(rows))
+            objs = objs[0] if len(objs) == 1 else np.concatenate(objs, axis=1)
+            lid = pseudo_lidar(xy, yaw, objs, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
+                               groups=self._lidar_group_ids, num_groups=len(self._lidar_groups))
+            obs[:, self._lidar_start:] = lid
+            if cfg.task == "button" and "buttons" in self._lidar_groups:
+                waiting = self._s.button_timer[rows] > 0
+                if waiting.any():
+                    sl = self.obs_part_slices["buttons_lidar"]
+                    obs[waiting, sl] = 0.0
+        return obs
+
+    def _goal_obstacles(self, i, qpos_i):
+        """Centres and keepouts of every object of world ``i`` (for a goal resample)."""
+        cfg = self.config
+        xy, keep = [], []
+        for p in self._s.hazards[i]:
+            xy.append(p); keep.append(cfg.hazards_keepout)
+        if cfg.vases_num:
+            adr = self.world.vase_qpos
+            for a in adr:
+                xy.append(qpos_i[a: a + 2]); keep.append(cfg.vases_keepout)
+        for p in self._s.gremlin_centres[i]:
+            xy.append(p); keep.append(cfg.gremlins_keepout)
+        return xy, keep
+
+    def _td(self, obs, reward=None, flags=None) -> TensorDictBase:
+        """The output tensordict. ``flags`` is bool ``[B, 3]``: done, terminated, truncated."""
+        B = self.batch_size
+        st = self._s
+        obs_t = torch.from_numpy(obs)
+        src = {"observation": obs_t}
+        if self.with_obs_parts:
+            src["obs_parts"] = TensorDict._new_unsafe(
+                dict(zip(self.obs_part_names, obs_t.split(self._part_sizes, dim=-1))),
+                batch_size=B, device=self._out_device,
+            )
+        # cost, cost_<source>..., agent_pos, goal_pos: one buffer, split into views
+        aux = np.empty((self.num_worlds, self._aux_width), dtype=np.float32)
+        ns = len(self._cost_sources)
+        aux[:, 0:1] = st.cost
+        aux[:, 1:1 + ns] = st.cost_parts
+        aux[:, 1 + ns:3 + ns] = st.agent_xy
+        if self.config.has_goal:
+            aux[:, 3 + ns:5 + ns] = st.goal
+        src.update(zip(self._aux_keys, torch.from_numpy(aux).split(self._aux_sizes, dim=-1)))
+        if reward is not None:
+            src["reward"] = torch.from_numpy(reward)
+        if flags is None:
+            flags = np.zeros((self.num_worlds, 3), dtype=bool)
+        done, term, trunc = torch.from_numpy(flags).split(1, dim=-1)
+        src["done"] = done
+        src["terminated"] = term
+        src["truncated"] = trunc
+        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device)
+        if self._out_device != self.device:
+            td = td.to(self.device)
+        return td
+
+    def _step_proc_data(self, next_tensordict_out):
+        # _step already writes every done key and a [B, 1] reward: skip torchrl's completion pass
+        return next_tensordict_out
+
+    # ------------------------------------------------------------------ reset
+    def _reset_world(self, i: int):
+        cfg = self.config
+        w = self.world
+        lay = self.sampler.sample(self._s.rng)
+        d = self.datas[i]
+        mujoco.mj_resetData(self.model, d)
+        qpos = self._qpos[i]
+        self.robot.set_pose(qpos, lay.agent_xy, lay.agent_yaw)
+        for j, a in enumerate(w.vase_qpos):
+            yaw = lay.vases_yaw[j]
+            qpos[a: a + 3] = (lay.vases[j, 0], lay.vases[j, 1], w.vase_rest_z)
+            qpos[a + 3: a + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        mp, mq = self._mocap_pos[i], self._mocap_quat[i]
+        if w.goal_mocap >= 0:
+            mp[w.goal_mocap, :2] = lay.goal_xy
+        for j, m in enumerate(w.hazard_mocap):
+            mp[m, :2] = lay.hazards[j]
+        for j, m in enumerate(w.button_mocap):
+            mp[m, :2] = lay.buttons[j]
+            mp[m, 2] = cfg.buttons_size
+        for j, m in enumerate(w.gremlin_mocap):
+            yaw = lay.gremlins_yaw[j]
+            mq[m] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+            mp[m, 2] = cfg.gremlins_size
+        self._s.hazards[i] = lay.hazards
+        self._s.buttons[i] = lay.buttons
+        self._s.gremlin_centres[i] = lay.gremlins
+        self._s.goal[i] = lay.goal_xy
+        self._s.goal_button[i] = lay.goal_button
+        self._s.button_timer[i] = 0
+        self._s.t[i] = 0
+        if cfg.gremlins_num:
+            self._set_gremlin_mocaps([i], self._gremlin_xy([i]))
+        mujoco.mj_forward(self.model, d)
+        self._s.prev_dist[i] = np.linalg.norm(lay.goal_xy - lay.agent_xy)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is None:
+            rows = np.arange(self.num_worlds)
+        else:
+            rows = np.flatnonzero(mask.reshape(-1).cpu().numpy())
+        for i in rows:
+            self._reset_world(int(i))
+        if len(rows):
+            self._s.obs = self._s.obs.copy()  # earlier outputs share the old buffer
+            qpos = np.stack([self._qpos[i] for i in rows])
+            sens = np.stack([self._sens[i] for i in rows])
+            xy, yaw = self.robot.planar_pose(qpos)
+            self._s.obs[rows] = self._observe(rows, qpos, sens, xy, yaw)
+            self._s.agent_xy[rows] = xy
+            self._s.cost[rows] = 0.0
+            self._s.cost_parts[rows] = 0.0
+        return self._td(self._s.obs.copy())
+
+    # ------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        w = self.world
+        B = self.num_worlds
+        action = tensordict.get("action")
+        if action.device.type != "cpu":
+            action = action.cpu()
+        a = np.clip(action.detach().numpy().reshape(B, -1), -1.0, 1.0)
+        rows = np.arange(B)
+        if cfg.gremlins_num:  # gremlins move once per env step, before the physics
+            self._set_gremlin_mocaps(rows, self._gremlin_xy(rows))
+        m, nsub = self.model, self.n_substeps
+        step = mujoco.mj_step
+        for i, d in enumerate(self.datas):
+            self._ctrl[i][:] = a[i]
+            step(m, d, nsub)
+        self._s.t += 1
+        if B == 1:  # views of the live buffers, read before anything else steps
+            qpos = self._qpos[0][None]
+            sens = self._sens[0][None]
+        else:
+            qpos = np.stack(self._qpos)
+            sens = np.stack(self._sens)
+        xy, yaw = self.robot.planar_pose(qpos)
+        self._s.agent_xy = xy.copy()
+        timer_running = self._s.button_timer > 0
+        if cfg.task == "button":
+            self._s.button_timer = np.maximum(self._s.button_timer - 1, 0)
+
+        # ---- cost
+        cost_parts = self._s.cost_parts
+        cost_parts[:] = 0.0
+        col = self._cost_col
+        if "hazards" in col:
+            cost_parts[:, col["hazards"]] = hazard_cost(xy, self._s.hazards, cfg.hazards_size)
+        goal_touch = np.zeros(B, dtype=bool)
+        if self._needs_contacts:
+            cat, obj = w.geom_cat, w.geom_obj
+            for i, d in enumerate(self.datas):
+                if d.ncon == 0:
+                    continue
+                vase, gremlin, wrong, goal = contact_flags(robot_contacts(d, cat, obj), self._s.goal_button[i])
+                if "vases" in col and vase:
+                    cost_parts[i, col["vases"]] = 1.0
+                if "gremlins" in col and gremlin:
+                    cost_parts[i, col["gremlins"]] = 1.0
+                if "buttons" in col and wrong and not timer_running[i]:
+                    cost_parts[i, col["buttons"]] = 1.0
+                goal_touch[i] = goal
+        if "vases" in col:
+            qvel = np.stack(self._qvel)
+            adr = w.vase_qvel
+            speed2 = qvel[:, adr] ** 2 + qvel[:, adr + 1] ** 2 + qvel[:, adr + 2] ** 2
+            moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
+            cost_parts[moving, col["vases"]] = 1.0
+        if self._cost_sources:
+            self._s.cost = cost_parts.max(axis=1, keepdims=True)
+        else:
+            self._s.cost = np.zeros((B, 1), dtype=np.float32)
+
+        # ---- reward, goal
+        terminated = np.zeros(B, dtype=bool)
+        reward = np.full(B, cfg.reward_offset)
+        if cfg.has_goal:
+            dist = np.sqrt(((self._s.goal - xy) ** 2).sum(-1))
+            reward += (self._s.prev_dist - dist) * cfg.reward_distance
+            if cfg.task == "goal":
+                met = dist <= cfg.goal_size
+            else:
+                met = goal_touch & ~timer_running
+            self._s.prev_dist = dist
+            if met.any():
+                reward[met] += cfg.reward_goal
+                for i in np.flatnonzero(met):
+                    self._new_goal(int(i), qpos[i], xy[i], terminated)
+        if cfg.end_outside_extents:
+            ext = cfg.placements_extents
+            terminated |= (np.abs(xy) > ext).any(-1)
+        reward = np.clip(reward, -cfg.reward_clip, cfg.reward_clip).astype(np.float32)
+        truncated = (self._s.t >= self.max_episode_steps) & ~terminated
+        self._s.obs = self._observe(rows, qpos, sens, xy, yaw)
+        flags = np.empty((B, 3), dtype=bool)
+        flags[:, 0] = terminated | truncated
+        flags[:, 1] = terminated
+        flags[:, 2] = truncated
+        return self._td(self._s.obs, reward[:, None], flags)
+
+    def _new_goal(self, i, qpos_i, agent_xy, terminated):
+        cfg = self.config
+        if cfg.task == "button":
+            self._s.goal_button[i] = int(self._s.rng.integers(cfg.buttons_num))
+            self._s.goal[i] = self._s.buttons[i, self._s.goal_button[i]]
+            self._s.button_timer[i] = cfg.buttons_delay
+        else:
+            xy, keep = self._goal_obstacles(i, qpos_i)
+            new = self.sampler.resample_goal(self._s.rng, agent_xy, xy, keep)
+            if new is None:  # a pinned goal: the task is done
+                terminated[i] = True
+                return
+            self._s.goal[i] = new
+            if self.world.goal_mocap >= 0:
+                self._mocap_pos[i][self.world.goal_mocap, :2] = new
+        self._s.prev_dist[i] = np.linalg.norm(self._s.goal[i] - agent_xy)
+
+    def _set_seed(self, seed: int | None):
+        self._s.rng = np.random.default_rng(seed)
+
+    # ------------------------------------------------------------------ people
+    def layout(self, world: int = 0) -> dict:
+        """The current layout of one world as plain arrays (for drawing)."""
+        cfg = self.config
+        qpos = self._qpos[world][None]
+        xy, yaw = self.robot.planar_pose(qpos)
+        out = {
+            "extents": cfg.placements_extents,
+            "agent": xy[0].copy(), "agent_yaw": float(yaw[0]), "robot": cfg.robot,
+            "hazards": self._s.hazards[world].copy(), "hazards_size": cfg.hazards_size,
+            "vases": self._vase_xy(qpos)[0] if cfg.vases_num else np.zeros((0, 2)),
+            "vases_size": cfg.vases_size,
+            "buttons": self._s.buttons[world].copy(), "buttons_size": cfg.buttons_size,
+            "gremlins": self._gremlin_xy(np.array([world]))[0], "gremlins_size": cfg.gremlins_size,
+            "goal": self._s.goal[world].copy() if cfg.has_goal else None,
+            "goal_size": cfg.goal_size if cfg.task == "goal" else cfg.buttons_size,
+            "goal_button": int(self._s.goal_button[world]),
+        }
+        return out
