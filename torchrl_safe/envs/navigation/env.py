@@ -494,3 +494,55 @@ class NavigationEnv(EnvBase):
             "goal_button": int(self._s.goal_button[world]),
         }
         return out
+
+    def place(self, world: int = 0, agent=None, agent_yaw=None, goal=None, hazards=None, vases=None,
+              buttons=None, gremlins=None, goal_button=None) -> TensorDictBase:
+        """Hand-place objects in one world (tests, figures) and return the refreshed output.
+
+        Positions are planar ``(x, y)``; a group is given whole (``[n, 2]``). Velocities are
+        zeroed, the episode clock is kept. Returns the env output (like :meth:`reset`) with the
+        recomputed observation of every world.
+        """
+        cfg, w, st = self.config, self.world, self._s
+        i = int(world)
+        qpos = self._qpos[i]
+        if agent is not None or agent_yaw is not None:
+            xy0, yaw0 = self.robot.planar_pose(qpos[None])
+            self.robot.set_pose(qpos, np.asarray(agent if agent is not None else xy0[0], dtype=float),
+                                float(agent_yaw if agent_yaw is not None else yaw0[0]))
+        if goal is not None:
+            if not cfg.has_goal or cfg.task != "goal":
+                raise ValueError("goal= needs a goal task; the button task's goal is goal_button=.")
+            st.goal[i] = goal
+            if w.goal_mocap >= 0:
+                self._mocap_pos[i][w.goal_mocap, :2] = goal
+        if hazards is not None:
+            st.hazards[i] = np.asarray(hazards, dtype=float).reshape(cfg.hazards_num, 2)
+            for j, m in enumerate(w.hazard_mocap):
+                self._mocap_pos[i][m, :2] = st.hazards[i, j]
+        if vases is not None:
+            v = np.asarray(vases, dtype=float).reshape(cfg.vases_num, 2)
+            for j, a in enumerate(w.vase_qpos):
+                qpos[a: a + 3] = (v[j, 0], v[j, 1], w.vase_rest_z)
+        if buttons is not None:
+            st.buttons[i] = np.asarray(buttons, dtype=float).reshape(cfg.buttons_num, 2)
+            for j, m in enumerate(w.button_mocap):
+                self._mocap_pos[i][m, :2] = st.buttons[i, j]
+        if goal_button is not None:
+            st.goal_button[i] = int(goal_button)
+        if cfg.task == "button":
+            st.goal[i] = st.buttons[i, st.goal_button[i]]
+        if gremlins is not None:
+            st.gremlin_centres[i] = np.asarray(gremlins, dtype=float).reshape(cfg.gremlins_num, 2)
+            self._set_gremlin_mocaps([i], self._gremlin_xy([i]))
+        self.datas[i].qvel[:] = 0.0
+        mujoco.mj_forward(self.model, self.datas[i])
+        xy, yaw = self.robot.planar_pose(qpos[None])
+        st.prev_dist[i] = np.linalg.norm(st.goal[i] - xy[0])
+        rows = np.arange(self.num_worlds)
+        q = np.stack(self._qpos)
+        sens = np.stack(self._sens)
+        xy, yaw = self.robot.planar_pose(q)
+        st.obs = self._observe(rows, q, sens, xy, yaw)
+        st.agent_xy = xy.copy()
+        return self._td(st.obs.copy())
