@@ -26,12 +26,29 @@ def test_draw_layout_with_trajectory(tmp_path, name):
     assert path.stat().st_size > 1000
 
 
+_FRAME_SCRIPT = """
+import numpy as np
+from torchrl_safe.envs import make_env
+from torchrl_safe.envs.navigation.render import RenderingUnavailable, render_frame
+env = make_env("pointgoal", seed=0)
+env.reset()
+try:
+    f = render_frame(env, width=64, height=48)
+except RenderingUnavailable as exc:
+    print("UNAVAILABLE", exc)
+else:
+    print("FRAME", f.shape, f.dtype, float(f.std()))
+"""
+
+
 def test_mujoco_frame_or_skip():
-    env = make_env("pointgoal", seed=0)
-    env.reset()
-    try:
-        frame = render_frame(env, width=64, height=48)
-    except RenderingUnavailable as exc:
-        pytest.skip(str(exc))
-    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
-    assert frame.std() > 0
+    # in a subprocess: a broken GL stack may abort the interpreter instead of raising
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _FRAME_SCRIPT], capture_output=True, text=True, timeout=120)
+    if "FRAME" not in out.stdout:
+        pytest.skip(f"no offscreen GL here: {out.stdout.strip()[-200:]} {out.stderr.strip()[-200:]}")
+    line = out.stdout.split("FRAME", 1)[1].split()
+    assert line[:3] == ["(48,", "64,", "3)"] and line[3] == "uint8"
+    assert float(line[4]) > 0

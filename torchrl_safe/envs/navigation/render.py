@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 
@@ -85,20 +87,18 @@ def render_frame(env, world: int = 0, width: int = 320, height: int = 240, camer
     renderer = _RENDERERS.get(key)
     if renderer is None:
         try:
-            renderer = mujoco.Renderer(env.model, height=height, width=width)
-        except Exception as first:  # no default GL context: try a headless EGL one
-            try:
+            if not os.environ.get("MUJOCO_GL") and not os.environ.get("DISPLAY"):
+                # headless without a chosen backend: make an EGL context current first
                 from mujoco.egl import GLContext
 
                 ctx = GLContext(width, height)
                 ctx.make_current()
                 _RENDERERS[("egl", width, height)] = ctx
-                renderer = mujoco.Renderer(env.model, height=height, width=width)
-            except Exception as exc:
-                raise RenderingUnavailable(
-                    "MuJoCo offscreen rendering needs an OpenGL backend (MUJOCO_GL=egl or osmesa): "
-                    f"{first}; EGL: {exc}"
-                ) from exc
+            renderer = mujoco.Renderer(env.model, height=height, width=width)
+        except Exception as exc:
+            raise RenderingUnavailable(
+                f"MuJoCo offscreen rendering needs an OpenGL backend (MUJOCO_GL=egl or osmesa): {exc}"
+            ) from exc
         _RENDERERS[key] = renderer
     renderer.update_scene(env.datas[world], camera=camera)
     return renderer.render().copy()
