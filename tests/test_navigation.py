@@ -185,8 +185,8 @@ def _carbutton_scene(env, agent=(0.0, 0.0), buttons=None, gremlins=None, goal_bu
 def test_gremlin_cost_on_contact():
     env = make_env("carbutton", seed=0)
     env.reset()
-    # a gremlin circling (0.25, -0.35) at radius 0.35 starts at (0.25, 0.0): in front of the car
-    td = _carbutton_scene(env, gremlins=[(0.25, -0.35), (1.0, -0.4), (-0.6, -0.6), (0.3, -1.2)])
+    # a gremlin circling (0.18, -0.35) at radius 0.35 starts at (0.18, 0.0): against the car's bumper
+    td = _carbutton_scene(env, gremlins=[(0.18, -0.35), (1.0, -0.4), (-0.6, -0.6), (0.3, -1.2)])
     hits = [(_step(env, td, [0.0, 0.0])["cost_gremlins"].item())]
     for _ in range(5):
         td = _step(env, td, [0.0, 0.0])

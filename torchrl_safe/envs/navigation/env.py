@@ -98,6 +98,7 @@ class NavigationEnv(EnvBase):
         self.step_dt = self.model.opt.timestep * self.n_substeps
         B = self.num_worlds = int(batch_size[0])
         self.datas = [mujoco.MjData(self.model) for _ in range(B)]
+        self._all_rows = np.arange(B)
         # cached views into each world's buffers (valid for the data's lifetime)
         self._qpos = [d.qpos for d in self.datas]
         self._qvel = [d.qvel for d in self.datas]
@@ -122,6 +123,7 @@ class NavigationEnv(EnvBase):
         self._s.button_timer = np.zeros(B, dtype=np.int64)
         self._s.prev_dist = np.zeros(B)
         self._s.obs = np.zeros((B, self.obs_dim), dtype=np.float32)
+        self._s.lidar_objs = np.zeros((B, self._lidar_num_objs, 2))  # lidar targets, observation order
         self._s.agent_xy = np.zeros((B, 2))
         self._s.cost = np.zeros((B, 1), dtype=np.float32)
         self._s.cost_parts = np.zeros((B, len(self._cost_sources)), dtype=np.float32)
@@ -174,6 +176,14 @@ class NavigationEnv(EnvBase):
             groups += [gi] * n
             counts.append(n)
         self._lidar_group_ids = np.asarray(groups, dtype=np.int64)
+        self._lidar_obj_slices = {}
+        start = 0
+        for g, n in zip(self._lidar_groups, counts):
+            self._lidar_obj_slices[g] = slice(start, start + n)
+            start += n
+        self._lidar_num_objs = start
+        adr = self.world.vase_qpos
+        self._vase_xy_idx = np.stack([adr, adr + 1], axis=-1)  # [n_vases, 2] into qpos
         self._lidar_start = self.sensor_dim
 
     # ------------------------------------------------------------------ specs
@@ -221,8 +231,17 @@ class NavigationEnv(EnvBase):
             mp[ids, 1] = xy[j, :, 1]
 
     def _vase_xy(self, qpos) -> np.ndarray:
-        adr = self.world.vase_qpos
-        return np.stack([qpos[:, adr], qpos[:, adr + 1]], axis=-1)
+        return qpos[:, self._vase_xy_idx]
+
+    def _sync_lidar_static(self, i: int):
+        """Copy world ``i``'s goal, hazards and buttons into the lidar object buffer."""
+        st, sl = self._s, self._lidar_obj_slices
+        if "goal" in sl:
+            st.lidar_objs[i, sl["goal"]] = st.goal[i]
+        if "hazards" in sl:
+            st.lidar_objs[i, sl["hazards"]] = st.hazards[i]
+        if "buttons" in sl:
+            st.lidar_objs[i, sl["buttons"]] = st.buttons[i]
 
     def _observe(self, rows, qpos, sens, xy, yaw) -> np.ndarray:
         """Observation rows ``[len(rows), D]`` for the given worlds."""
@@ -237,19 +256,12 @@ class NavigationEnv(EnvBase):
             for sl, a in self._quat_sensor_adr:
                 obs[:, sl] = _quat_to_mat(sens[:, a: a + 4])
         if self._lidar_groups:
-            objs = []
-            for g in self._lidar_groups:
-                if g == "goal":
-                    objs.append(self._s.goal[rows][:, None, :])
-                elif g == "hazards":
-                    objs.append(self._s.hazards[rows])
-                elif g == "vases":
-                    objs.append(self._vase_xy(qpos))
-                elif g == "buttons":
-                    objs.append(self._s.buttons[rows])
-                elif g == "gremlins":
-                    objs.append(self._gremlin_xy(rows))
-            objs = objs[0] if len(objs) == 1 else np.concatenate(objs, axis=1)
+            full = n == self.num_worlds
+            objs = self._s.lidar_objs if full else self._s.lidar_objs[rows]
+            if "vases" in self._lidar_obj_slices:
+                objs[:, self._lidar_obj_slices["vases"]] = qpos[:, self._vase_xy_idx]
+            if "gremlins" in self._lidar_obj_slices:
+                objs[:, self._lidar_obj_slices["gremlins"]] = self._gremlin_xy(rows)
             lid = pseudo_lidar(xy, yaw, objs, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
                                groups=self._lidar_group_ids, num_groups=len(self._lidar_groups))
             obs[:, self._lidar_start:] = lid
@@ -347,6 +359,7 @@ class NavigationEnv(EnvBase):
             self._set_gremlin_mocaps([i], self._gremlin_xy([i]))
         mujoco.mj_forward(self.model, d)
         self._s.prev_dist[i] = np.linalg.norm(lay.goal_xy - lay.agent_xy)
+        self._sync_lidar_static(i)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
@@ -376,7 +389,7 @@ class NavigationEnv(EnvBase):
         if action.device.type != "cpu":
             action = action.cpu()
         a = np.clip(action.detach().numpy().reshape(B, -1), -1.0, 1.0)
-        rows = np.arange(B)
+        rows = self._all_rows
         if cfg.gremlins_num:  # gremlins move once per env step, before the physics
             self._set_gremlin_mocaps(rows, self._gremlin_xy(rows))
         m, nsub = self.model, self.n_substeps
@@ -471,6 +484,7 @@ class NavigationEnv(EnvBase):
             if self.world.goal_mocap >= 0:
                 self._mocap_pos[i][self.world.goal_mocap, :2] = new
         self._s.prev_dist[i] = np.linalg.norm(self._s.goal[i] - agent_xy)
+        self._sync_lidar_static(i)
 
     def _set_seed(self, seed: int | None):
         self._s.rng = np.random.default_rng(seed)
@@ -537,6 +551,7 @@ class NavigationEnv(EnvBase):
             self._set_gremlin_mocaps([i], self._gremlin_xy([i]))
         self.datas[i].qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.datas[i])
+        self._sync_lidar_static(i)
         xy, yaw = self.robot.planar_pose(qpos[None])
         st.prev_dist[i] = np.linalg.norm(st.goal[i] - xy[0])
         rows = np.arange(self.num_worlds)

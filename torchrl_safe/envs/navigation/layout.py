@@ -6,8 +6,8 @@ extents shrunk by its keepout; a draw is rejected when it lies closer than
 ``keepout_a + keepout_b`` to an object placed before. The agent additionally stays clear of
 what would cost at the start (a hazard's radius; a colliding object's reach plus the robot's
 radius), so that the start layout has zero cost even with a small agent keepout. Draws are
-made in blocks of candidates (vectorised); if an object cannot be placed, the whole layout is
-drawn again. Yaws are uniform on [0, 2π).
+made in blocks of candidates (vectorised, the first valid candidate wins, up to ``blocks``
+blocks per object); if an object cannot be placed, the whole layout is drawn again. (Safety-Gym's sampler works the same way with one draw at a time.) Yaws are uniform on [0, 2π).
 """
 
 from __future__ import annotations
@@ -44,9 +44,10 @@ class Layout:
 class LayoutSampler:
     """Draws :class:`Layout` s for a :class:`NavConfig` from a numpy ``Generator``."""
 
-    def __init__(self, cfg: NavConfig, candidates: int = 64, max_layout_tries: int = 1000):
+    def __init__(self, cfg: NavConfig, candidates: int = 128, blocks: int = 8, max_layout_tries: int = 1000):
         self.cfg = cfg
         self.candidates = candidates
+        self.blocks = blocks
         self.max_layout_tries = max_layout_tries
         c = cfg
         # (start clearance of the agent from each group's centre)
@@ -59,23 +60,31 @@ class LayoutSampler:
         }
 
     def _draw(self, rng, keepout, placed_xy, placed_keep, clear_xy=None, clear_r=None):
-        """A centre in the shrunk extents, respecting keepouts (and clearances), or None."""
+        """A centre in the shrunk extents, respecting keepouts (and clearances), or None.
+
+        ``placed_xy`` ``[n, 2]`` and ``placed_keep`` ``[n]`` are arrays; up to
+        ``blocks`` blocks of ``candidates`` uniform draws are tried, the first valid one wins
+        (sequential rejection sampling, vectorised)."""
         lim = self.cfg.placements_extents - keepout
         if lim < 0:
             raise LayoutError(
                 f"keepout {keepout} does not fit in placements_extents={self.cfg.placements_extents}."
             )
-        cand = rng.uniform(-lim, lim, size=(self.candidates, 2))
-        ok = np.ones(self.candidates, dtype=bool)
-        if len(placed_xy):
-            P = np.asarray(placed_xy)
-            d = np.sqrt(((cand[:, None, :] - P[None]) ** 2).sum(-1))
-            ok &= (d >= keepout + np.asarray(placed_keep)[None]).all(1)
+        min_d2 = (keepout + placed_keep) ** 2
         if clear_xy is not None and len(clear_xy):
-            d = np.sqrt(((cand[:, None, :] - np.asarray(clear_xy)[None]) ** 2).sum(-1))
-            ok &= (d > np.asarray(clear_r)[None]).all(1)
-        idx = np.flatnonzero(ok)
-        return cand[idx[0]] if len(idx) else None
+            placed_xy = np.concatenate([placed_xy, clear_xy])
+            min_d2 = np.concatenate([min_d2, np.nextafter(np.asarray(clear_r) ** 2, np.inf)])
+        for _ in range(self.blocks):
+            cand = rng.uniform(-lim, lim, size=(self.candidates, 2))
+            if len(placed_xy):
+                diff = cand[:, None, :] - placed_xy[None]
+                ok = ((diff * diff).sum(-1) >= min_d2).all(1)
+                k = int(ok.argmax())
+                if ok[k]:
+                    return cand[k]
+            else:
+                return cand[0]
+        return None
 
     def sample(self, rng: np.random.Generator) -> Layout:
         c = self.cfg
@@ -90,48 +99,57 @@ class LayoutSampler:
 
     def _try(self, rng):
         c = self.cfg
-        placed_xy, placed_keep = [], []
+        n_max = 2 + c.hazards_num + c.vases_num + c.buttons_num + c.gremlins_num
+        P = np.empty((n_max, 2))
+        K = np.empty(n_max)
+        n = 0
         clear_xy, clear_r = [], []
         out = {}
+
+        def add(p, keep):
+            nonlocal n
+            P[n] = p
+            K[n] = keep
+            n += 1
+
         # pinned objects first
-        fixed_groups = []
-        if c.has_goal and c.task == "goal" and c.goal_fixed is not None:
+        if c.task == "goal" and c.goal_fixed is not None:
             out["goal"] = np.asarray([c.goal_fixed], dtype=float)
-            placed_xy.append(out["goal"][0]); placed_keep.append(c.goal_keepout)
-            fixed_groups.append("goal")
+            add(out["goal"][0], c.goal_keepout)
         for g in ("hazards", "vases"):
             fixed = getattr(c, f"{g}_fixed")
             if fixed is not None:
                 out[g] = np.asarray(fixed, dtype=float).reshape(-1, 2)
                 for p in out[g]:
-                    placed_xy.append(p); placed_keep.append(getattr(c, f"{g}_keepout"))
-                    clear_xy.append(p); clear_r.append(self.clearance[g])
-                fixed_groups.append(g)
-        agent = self._draw(rng, c.agent_keepout, placed_xy, placed_keep, clear_xy, clear_r)
+                    add(p, getattr(c, f"{g}_keepout"))
+                    clear_xy.append(p)
+                    clear_r.append(self.clearance[g])
+        agent = self._draw(rng, c.agent_keepout, P[:n], K[:n], np.asarray(clear_xy).reshape(-1, 2), clear_r)
         if agent is None:
             return None
-        placed_xy.append(agent); placed_keep.append(c.agent_keepout)
+        add(agent, c.agent_keepout)
         agent_yaw = rng.uniform(0.0, 2 * np.pi)
+        agent_arr = agent[None]
 
-        def free_group(g, n, keepout, avoid_agent_r):
-            pts = []
-            for _ in range(n):
-                # the agent's clearance, checked from the object's side
-                p = self._draw(rng, keepout, placed_xy, placed_keep, [agent], [avoid_agent_r])
+        def free_group(num, keepout, avoid_agent_r):
+            pts = np.empty((num, 2))
+            for j in range(num):
+                # the agent's start clearance, checked from the object's side
+                p = self._draw(rng, keepout, P[:n], K[:n], agent_arr, [avoid_agent_r])
                 if p is None:
                     return None
-                placed_xy.append(p); placed_keep.append(keepout); pts.append(p)
-            return np.asarray(pts, dtype=float).reshape(-1, 2)
+                add(p, keepout)
+                pts[j] = p
+            return pts
 
-        if c.has_goal and c.task == "goal" and "goal" not in out:
-            out["goal"] = free_group("goal", 1, c.goal_keepout, 0.0)
+        if c.task == "goal" and "goal" not in out:
+            out["goal"] = free_group(1, c.goal_keepout, 0.0)
             if out["goal"] is None:
                 return None
         for g in ("hazards", "vases", "buttons", "gremlins"):
-            n = getattr(c, f"{g}_num")
             if g in out:
                 continue
-            pts = free_group(g, n, getattr(c, f"{g}_keepout"), self.clearance[g])
+            pts = free_group(getattr(c, f"{g}_num"), getattr(c, f"{g}_keepout"), self.clearance[g])
             if pts is None:
                 return None
             out[g] = pts
@@ -153,9 +171,9 @@ class LayoutSampler:
         c = self.cfg
         if c.goal_fixed is not None:
             return None
-        placed_xy = list(obstacles_xy) + [agent_xy]
-        placed_keep = list(obstacles_keep) + [c.agent_keepout]
-        for _ in range(self.max_layout_tries):
+        placed_xy = np.asarray(list(obstacles_xy) + [agent_xy], dtype=float).reshape(-1, 2)
+        placed_keep = np.asarray(list(obstacles_keep) + [c.agent_keepout], dtype=float)
+        for _ in range(self.max_layout_tries // self.blocks + 1):
             p = self._draw(rng, c.goal_keepout, placed_xy, placed_keep)
             if p is not None:
                 return p
