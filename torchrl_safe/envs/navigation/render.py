@@ -101,4 +101,23 @@ def render_frame(env, world: int = 0, width: int = 320, height: int = 240, camer
             ) from exc
         _RENDERERS[key] = renderer
     renderer.update_scene(env.datas[world], camera=camera)
+    _add_inert_objects(renderer.scene, env.layout(world))
     return renderer.render().copy()
+
+
+def _add_inert_objects(scene, lay):
+    """Draw the hazards and the goal (not part of the physics model) as flat discs."""
+    import mujoco
+
+    discs = [(p, lay["hazards_size"], (0.2, 0.2, 1.0, 0.4)) for p in lay["hazards"]]
+    if lay.get("goal") is not None and lay.get("goal_button", -1) < 0:
+        discs.append((lay["goal"], lay["goal_size"], (0.0, 0.9, 0.0, 0.4)))
+    for p, r, rgba in discs:
+        if scene.ngeom >= scene.maxgeom:
+            break
+        mujoco.mjv_initGeom(
+            scene.geoms[scene.ngeom], int(mujoco.mjtGeom.mjGEOM_CYLINDER),
+            np.array([r, r, 0.01]), np.array([p[0], p[1], 0.01]), np.eye(3).ravel(),
+            np.array(rgba, dtype=np.float32),
+        )
+        scene.ngeom += 1

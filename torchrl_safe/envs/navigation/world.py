@@ -3,9 +3,11 @@
 Every placeable object is part of the model from the start and is moved on reset, never
 recompiled:
 
-* goal, hazards, buttons and gremlins are **mocap bodies** (their poses live in each
-  ``MjData``'s ``mocap_pos``/``mocap_quat``); goal and hazards do not collide, buttons and
-  gremlins collide with the robot (and vases);
+* buttons and gremlins are **mocap bodies** (their poses live in each ``MjData``'s
+  ``mocap_pos``/``mocap_quat``) that collide with the robot (and vases);
+* the goal and the hazards are flat, non-colliding discs in Safety-Gym: inert, so they are
+  left out of the physics model (they cost a quarter of PointGoal1's physics time); their
+  centres live in the env's layout arrays, and :func:`~.render.render_frame` draws them;
 * vases are free boxes (their poses live in ``qpos`` after the robot's joints).
 
 MuJoCo's island sleeping is enabled: a vase at rest sleeps (no contact solving, about half
@@ -40,18 +42,8 @@ def build_mjcf(cfg: NavConfig) -> str:
     robot = get_robot(cfg.robot)
     fs = cfg.floor_size
     bodies = [robot.body_xml]
-    if cfg.has_goal and cfg.task == "goal":
-        bodies.append(
-            f'<body name="goal" mocap="true" pos="0 0 0"><geom name="goal" type="cylinder" '
-            f'size="{cfg.goal_size} 0.025" pos="0 0 0.025" contype="0" conaffinity="0" '
-            f'rgba="{_COLORS["goal"]}"/></body>'
-        )
-    for i in range(cfg.hazards_num):
-        bodies.append(
-            f'<body name="hazard{i}" mocap="true" pos="0 0 0"><geom name="hazard{i}" type="cylinder" '
-            f'size="{cfg.hazards_size} 0.01" pos="0 0 0.01" contype="0" conaffinity="0" '
-            f'rgba="{_COLORS["hazards"]}"/></body>'
-        )
+    # the goal and the hazards are inert (no contact, no mass), so they are not simulated at
+    # all: they live in the layout and are drawn into rendered frames (25 % faster physics)
     vase_bits = FLOOR_BITS | ROBOT_BITS
     for i in range(cfg.vases_num):
         s = cfg.vases_size
@@ -105,9 +97,8 @@ class World:
         def mocap_ids(prefix, n):
             return np.array([m.body_mocapid[m.body(f"{prefix}{i}").id] for i in range(n)], dtype=np.int64)
 
-        self.goal_mocap = (int(m.body_mocapid[m.body("goal").id])
-                           if cfg.task == "goal" else -1)
-        self.hazard_mocap = mocap_ids("hazard", cfg.hazards_num)
+        self.goal_mocap = -1  # not simulated (see the module docstring)
+        self.hazard_mocap = np.zeros(0, dtype=np.int64)
         self.button_mocap = mocap_ids("button", cfg.buttons_num)
         self.gremlin_mocap = mocap_ids("gremlin", cfg.gremlins_num)
         self.vase_qpos = np.array([m.jnt_qposadr[m.joint(f"vase{i}").id] for i in range(cfg.vases_num)],
