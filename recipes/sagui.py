@@ -288,7 +288,8 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     )
     batch = cfg.schedule.batch_size
     if mode == "control_switch":
-        replay = MixtureReplay(max(batch, cfg.schedule.buffer_size // 2), cfg.sampling.student_fraction, batch_size=batch)
+        replay = MixtureReplay(max(batch, cfg.schedule.buffer_size // 2), cfg.sampling.student_fraction,
+                               require_both=bool(cfg.sampling.get("require_both", True)), batch_size=batch)
     else:
         replay = build_replay(cfg.schedule.buffer_size, batch)
     tap = EpisodeTap(replay)

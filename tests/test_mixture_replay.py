@@ -63,3 +63,14 @@ def test_default_batch_size_and_state_round_trip():
     assert len(copy.student) == 10 and len(copy.guide) == 10
     with pytest.raises(ValueError, match="batch_size"):
         MixtureReplay(10).sample()
+
+
+def test_without_require_both_a_lone_buffer_serves_whole_batches():
+    replay = MixtureReplay(capacity=100, batch_size=16, require_both=False)
+    replay.extend(batch([False] * 20))
+    assert replay.ready()
+    assert not replay.sample()["guide_acted"].any()
+    replay.extend(batch([True] * 2))
+    assert int(replay.sample()["guide_acted"].sum()) == 2  # the guide's 2 samples, 14 student ones
+    replay.extend(batch([True] * 30))
+    assert int(replay.sample()["guide_acted"].sum()) == 4  # the exact 12 + 4 split again

@@ -27,6 +27,10 @@ class MixtureReplay:
         student_fraction: :math:`P_{\\mathcal D^\\circ}`, the share of every batch drawn from the
             student's buffer (0.75).
         split_key: the bool entry telling which policy acted (``"guide_acted"``).
+        require_both: ``True`` (published): :meth:`ready` waits until both buffers hold a batch.
+            ``False``: updates may start once the buffers hold a batch together; until both hold
+            their share, a batch is topped up from the other buffer (a student that never pays a
+            cost would otherwise never be trained).
         batch_size: the default batch size of :meth:`sample` and :meth:`ready` (so the buffer can
             stand in for a torchrl replay buffer in a training loop).
         device: the storage device.
@@ -37,6 +41,7 @@ class MixtureReplay:
         capacity: int,
         student_fraction: float = 0.75,
         split_key=GUIDE_ACTED_KEY,
+        require_both: bool = True,
         batch_size: int | None = None,
         device="cpu",
     ):
@@ -47,6 +52,7 @@ class MixtureReplay:
         if batch_size is not None and int(batch_size) < 1:
             raise ValueError(f"batch_size={batch_size} is not allowed: it must be >= 1.")
         self.batch_size = None if batch_size is None else int(batch_size)
+        self.require_both = bool(require_both)
         self.capacity = int(capacity)
         self.student_fraction = float(student_fraction)
         self.split_key = split_key
@@ -86,11 +92,21 @@ class MixtureReplay:
     def ready(self, batch_size: int | None = None) -> bool:
         """True once both buffers hold at least ``batch_size`` samples (updates may start)."""
         batch_size = self._batch(batch_size)
+        if not self.require_both:
+            return len(self) >= batch_size
         return len(self.student) >= batch_size and len(self.guide) >= batch_size
 
     def sample(self, batch_size: int | None = None) -> TensorDictBase:
         """A batch of exactly ``⌊P·B + 1/2⌋`` student and the rest guide samples (student first)."""
-        n_student, n_guide = self.split_counts(self._batch(batch_size))
+        batch_size = self._batch(batch_size)
+        n_student, n_guide = self.split_counts(batch_size)
+        if not self.require_both:  # top up from the other buffer while one lacks its share
+            if len(self.guide) < n_guide:
+                n_guide = len(self.guide)
+                n_student = batch_size - n_guide
+            elif len(self.student) < n_student:
+                n_student = len(self.student)
+                n_guide = batch_size - n_student
         for name, n, buf in (("student", n_student, self.student), ("guide", n_guide, self.guide)):
             if n and len(buf) == 0:
                 raise RuntimeError(f"MixtureReplay: the {name} buffer is empty; check ready(batch_size) first.")
