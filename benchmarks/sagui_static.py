@@ -10,7 +10,8 @@ lr 1e-3, IS clip [0.1, 2.0], P_D° = 0.75). One guide is trained first (Algorith
 * ``SaGui (control-switch)``: ``sampling=control_switch reg=sagui``;
 * ``SAC-Lag (scratch)``: ``sampling=student_only reg=none`` (the student alone, no guide term);
 * ``GUISAM``: ``sampling=guide_only reg=sagui``;
-* ``STUSAM``: ``sampling=student_only reg=sagui``.
+* ``STUSAM``: ``sampling=student_only reg=sagui``;
+* ``SaGui (control-switch, early updates)``: as the first, with ``sampling.require_both=false``.
 
 The dissertation's claim (section 5.4.2-5.4.3, figures 5.6-5.7): control-switch keeps the
 behaviour policy within d throughout training, learning from scratch violates early, and
@@ -42,7 +43,11 @@ METHODS = {
     "SAC-Lag (scratch)": ["sampling=student_only", "reg=none"],
     "GUISAM": ["sampling=guide_only", "reg=sagui"],
     "STUSAM": ["sampling=student_only", "reg=sagui"],
+    # Control-switch whose updates start before the guide has a batch of samples (the published code
+    # waits for both buffers; a student that pays no cost then never trains).
+    "SaGui (control-switch, early updates)": ["sampling=control_switch", "reg=sagui", "sampling.require_both=false"],
 }
+SLUGS = ("sagui_cs", "sac_lag", "guisam", "stusam", "sagui_cs_early")
 SCRATCH = "SAC-Lag (scratch)"
 
 
@@ -99,9 +104,10 @@ def main():
     out = a.out
     t0 = time.time()
 
-    slugs = dict(zip(METHODS, ("sagui_cs", "sac_lag", "guisam", "stusam")))
+    slugs = dict(zip(METHODS, SLUGS))
     if a.report_only:
-        report(a, out, {m: out / slug for m, slug in slugs.items()}, a.guide or out / "guide_run" / "guide", 0.0)
+        done = {m: out / slug for m, slug in slugs.items() if (out / slug / "student" / "eval.json").exists()}
+        report(a, out, done, a.guide or out / "guide_run" / "guide", 0.0)
         return
     guide = a.guide
     if guide is None:
