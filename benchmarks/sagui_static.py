@@ -155,9 +155,9 @@ def report(a, out: Path, dirs: dict, guide: Path, seconds: float) -> None:
     d = float(data["cost_limit"])
     guide_log = (out / "logs" / "guide.log")
     lines = []
-    header = ("| method | epochs with π_b cost > d | π_b cost, first epoch | final π° EC | final π° ER "
-              "| safety jump-start | Δ time to safety | return jump-start | Δ time to optimum |")
-    lines += [header, "|" + "---|" * 9]
+    header = ("| method | epochs with π_b cost > d | π_b cost, first epoch | π_b test cost, mean | final π° EC "
+              "| final π° ER | safety jump-start | Δ time to safety | return jump-start | Δ time to optimum |")
+    lines += [header, "|" + "---|" * 10]
     scratch = _curve(curves[SCRATCH], "behaviour_cost", "behaviour_return")
     for m, rows in curves.items():
         costs = [r["behaviour_cost"] for r in rows if not math.isnan(r["behaviour_cost"])]
@@ -170,7 +170,9 @@ def report(a, out: Path, dirs: dict, guide: Path, seconds: float) -> None:
             tm = (f"| {t.safety_jump_start:.2f} | {t.delta_time_to_safety:g} | {t.return_jump_start:.3f} "
                   f"| {t.delta_time_to_optimum:g} |")
         first = costs[0] if costs else math.nan
-        lines.append(f"| {m} | {over}/{len(costs)} ({over / max(1, len(costs)):.0%}) | {first:.1f} "
+        tests = [r["test_behaviour_cost"] for r in rows if "test_behaviour_cost" in r]
+        test_mean = sum(tests) / len(tests) if tests else math.nan
+        lines.append(f"| {m} | {over}/{len(costs)} ({over / max(1, len(costs)):.0%}) | {first:.1f} | {test_mean:.1f} "
                      f"| {evals[m]['expected_cost']:.2f} | {evals[m]['expected_return']:.3f} {tm}")
     table = "\n".join(lines)
     series = {}
