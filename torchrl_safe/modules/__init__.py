@@ -1,14 +1,39 @@
 """Networks, policy files and risk measures."""
 
+from torchrl_safe.modules.cost_networks import GaussianCostNetwork, build_gaussian_cost_critic
 from torchrl_safe.modules.networks import (
     ClampedGaussianParams,
     build_state_action_critic,
     build_tanh_normal_actor,
 )
 from torchrl_safe.modules.policy_io import load_policy, register_policy_kind, save_policy
+from torchrl_safe.modules.quantile_network import (
+    CosineQuantileEmbedding,
+    QuantileCostNetwork,
+    build_quantile_cost_critic,
+)
+from torchrl_safe.modules.risk import (
+    GaussianCVaR,
+    QuantileCVaR,
+    cvar_fractions,
+    gaussian_cvar,
+    gaussian_cvar_coefficient,
+    quantile_cvar,
+)
 
 __all__ = [
     "ClampedGaussianParams",
+    "CosineQuantileEmbedding",
+    "GaussianCVaR",
+    "GaussianCostNetwork",
+    "QuantileCVaR",
+    "QuantileCostNetwork",
+    "build_gaussian_cost_critic",
+    "build_quantile_cost_critic",
+    "cvar_fractions",
+    "gaussian_cvar",
+    "gaussian_cvar_coefficient",
+    "quantile_cvar",
     "build_state_action_critic",
     "build_tanh_normal_actor",
     "load_policy",

@@ -105,3 +105,13 @@ class _ConcatThen(nn.Module):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat(inputs, -1))
+
+    def compile_functional(self, prefix: tuple):
+        """Tensor-level forward for :mod:`torchrl_safe.modules.functional`."""
+        from torchrl_safe.modules.functional import _compile
+
+        compiled = _compile(self.net, prefix + ("net",))
+        if compiled is None:
+            return None
+        fn, paths = compiled
+        return (lambda params, *inputs: fn(params, torch.cat(inputs, -1))), paths

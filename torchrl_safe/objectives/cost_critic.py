@@ -15,6 +15,10 @@ Any critic with these two methods plugs into :class:`~torchrl_safe.objectives.WC
 WCSAC-GS (section 3.3) and the quantile critic WCSAC-IQN (section 4.2).
 
 Costs are shaped ``[*B, M]`` for ``M`` constraints; so are the critic outputs and ``risk``.
+
+An actor loss that needs both the critic loss and :math:`\Gamma` at the buffer actions
+calls :meth:`CostCriticLoss.loss_and_risk`, which critics may override to share work
+between the two (the default calls ``forward`` then ``risk``).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.objectives import LossModule
 
 from torchrl_safe.conventions import COST_KEY
+from torchrl_safe.modules.functional import functional_network
 
 
 def weighted_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
@@ -88,6 +93,13 @@ class CostCriticLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError
 
+    def loss_and_risk(self, tensordict: TensorDictBase, alpha: float) -> tuple[TensorDictBase, torch.Tensor]:
+        """``(forward(tensordict), risk(tensordict, alpha))`` with the risk detached (no graph)."""
+        out = self(tensordict)
+        with torch.no_grad():
+            risk = self.risk(tensordict, alpha)
+        return out, risk
+
     # -- shared helpers ----------------------------------------------------------------
     def _not_done(self, tensordict: TensorDictBase) -> torch.Tensor:
         terminated = tensordict.get(("next", self.tensor_keys.terminated))
@@ -129,22 +141,34 @@ class ExpectedCostLoss(CostCriticLoss):
         super().__init__(gamma=gamma)
         self.value_key = value_key
         self.convert_to_functional(cost_network, "cost_network", create_target_params=True)
+        fn = functional_network(cost_network)
+        self._fn = fn if fn is not None and list(fn.out_keys) == [value_key] else None
 
-    def _value(self, tensordict: TensorDictBase, params) -> torch.Tensor:
+    def _value(self, tensordict: TensorDictBase, params, detach: bool = False) -> torch.Tensor:
+        fn = self._fn
+        if fn is not None:
+            return fn(fn.params(params, detach), *[tensordict.get(k) for k in fn.in_keys])
+        if detach:
+            params = params.detach()
         td = tensordict.select(*self.cost_network.in_keys, strict=False)
         with params.to_module(self.cost_network):
             return self.cost_network(td).get(self.value_key)
 
     def risk(self, tensordict, alpha: float = 1.0, detach_params: bool = False) -> torch.Tensor:
-        params = self.cost_network_params.detach() if detach_params else self.cost_network_params
-        return self._value(tensordict, params)
+        return self._value(tensordict, self.cost_network_params, detach=detach_params)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _loss(self, tensordict: TensorDictBase):
         with torch.no_grad():
             next_q = self._value(tensordict.get("next"), self.target_cost_network_params)
             target = self._cost(tensordict) + self.gamma * self._not_done(tensordict) * next_q
         q = self._value(tensordict, self.cost_network_params)
         loss = weighted_mean(0.5 * (q - target).pow(2), self._sample_weight(tensordict))
-        return TensorDict(
-            {"loss_cost": loss, "cost_value": q.detach().mean(), "cost_target": target.mean()}, []
-        )
+        out = TensorDict({"loss_cost": loss, "cost_value": q.detach().mean(), "cost_target": target.mean()}, [])
+        return out, q
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._loss(tensordict)[0]
+
+    def loss_and_risk(self, tensordict: TensorDictBase, alpha: float):
+        out, q = self._loss(tensordict)
+        return out, q.detach()

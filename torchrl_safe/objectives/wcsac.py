@@ -45,6 +45,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _vmap_func
 
+from torchrl_safe.modules.functional import functional_network, functional_tanh_normal_actor
 from torchrl_safe.objectives.cost_critic import CostCriticLoss, ExpectedCostLoss, weighted_mean
 
 
@@ -78,6 +79,12 @@ class WCSACLoss(LossModule):
             (read by :meth:`param_groups`).
         action_dim: size of the action, for the automatic target entropy; inferred from
             the actor's spec when possible.
+
+    Speed: when the actor is a tanh-Gaussian ``ProbabilisticActor`` over an MLP and the reward
+    critic an MLP ``ValueOperator`` (the :mod:`torchrl_safe.modules.networks` builders), the
+    loss runs them as plain tensor functions over its parameter TensorDicts (the twin critics
+    in one batched product, see :mod:`torchrl_safe.modules.functional`); other modules take the
+    generic TensorDict path. Both compute the same quantities.
     """
 
     @dataclass
@@ -149,11 +156,21 @@ class WCSACLoss(LossModule):
             compare_against=list(actor_network.parameters()),
         )
         self.cost_critic = cost_critic
-        # Mirror the critic's parameters so that ``SoftUpdate(loss)`` finds its targets.
-        self.cost_network_params = cost_critic.cost_network_params
-        self.target_cost_network_params = cost_critic.target_cost_network_params
-        self._has_update_associated["cost_network"] = False
-        cost_critic._has_update_associated["cost_network"] = True  # updated through this loss
+        # Mirror every ``X_params`` / ``target_X_params`` pair of the critic so that
+        # ``SoftUpdate(loss)`` finds its targets (``cost_network`` keeps its name, other
+        # names get a ``cost_`` prefix).
+        for name, child in list(cost_critic.named_children()):
+            if not (name.startswith("target_") and name.endswith("_params")):
+                continue
+            base = name[len("target_") : -len("_params")]
+            source = getattr(cost_critic, f"{base}_params", None)
+            if source is None:
+                continue
+            mirror = base if base.startswith("cost") else f"cost_{base}"
+            setattr(self, f"{mirror}_params", source)
+            setattr(self, f"target_{mirror}_params", child)
+            self._has_update_associated[mirror] = False
+            cost_critic._has_update_associated[base] = True  # updated through this loss
 
         cost_limit = torch.as_tensor(cost_limit, dtype=torch.float32).reshape(-1)
         self.register_buffer("cost_limit", cost_limit)
@@ -179,6 +196,10 @@ class WCSACLoss(LossModule):
             target_entropy = -float(action_dim)
         self.register_buffer("target_entropy", torch.tensor(float(target_entropy)))
         self._vmap_q = _vmap_func(self.qvalue_network, (None, 0), randomness="different")
+        self._fast_actor = functional_tanh_normal_actor(actor_network)
+        self._fast_q = functional_network(qvalue_network)
+        if self._fast_q is not None and list(self._fast_q.out_keys) != [self.tensor_keys.state_action_value]:
+            self._fast_q = None
 
     # -- weights ---------------------------------------------------------------------
     @property
@@ -202,13 +223,23 @@ class WCSACLoss(LossModule):
         return groups
 
     # -- pieces ------------------------------------------------------------------------
-    def _q_values(self, tensordict: TensorDictBase, params) -> torch.Tensor:
-        """``[num_qvalue_nets, *B, 1]`` reward-critic values at the batch's (s, a)."""
+    def _q_values(self, tensordict: TensorDictBase, params, action=None, detach: bool = False) -> torch.Tensor:
+        """``[num_qvalue_nets, *B, 1]`` reward-critic values at the batch's ``s`` and ``action`` (default: its own)."""
+        fast = self._fast_q
+        if fast is not None:
+            key = self.tensor_keys.action
+            inputs = [action if (k == key and action is not None) else tensordict.get(k) for k in fast.in_keys]
+            return fast(fast.params(params, detach), *inputs)
         td = tensordict.select(*self.qvalue_network.in_keys, strict=False)
-        return self._vmap_q(td, params).get(self.tensor_keys.state_action_value)
+        if action is not None:
+            td.set(self.tensor_keys.action, action)
+        return self._vmap_q(td, params.detach() if detach else params).get(self.tensor_keys.state_action_value)
 
     def _policy_sample(self, tensordict: TensorDictBase, params):
-        """Reparameterised action and log-prob of the current actor at the batch's states."""
+        """Reparameterised action and log-prob ``[*B, 1]`` of the current actor at the batch's states."""
+        fast = self._fast_actor
+        if fast is not None:
+            return fast(fast.params(params), tensordict.get(fast.in_key))
         with set_exploration_type(ExplorationType.RANDOM), params.to_module(self.actor_network):
             dist = self.actor_network.get_dist(tensordict)
             action = dist.rsample()
@@ -247,19 +278,18 @@ class WCSACLoss(LossModule):
         q = self._q_values(tensordict, self.qvalue_network_params)
         loss_qvalue = weighted_mean(0.5 * (q - target.unsqueeze(0)).pow(2), weight) * self.num_qvalue_nets
 
-        # The cost critic's own loss, given the same next actions.
+        # The cost critic's own loss given the same next actions, and Gamma at the buffer actions.
         critic_td = tensordict.copy()
         critic_td.set("next", next_td)
-        cost_out = self.cost_critic(critic_td)
+        cost_out, risk_buffer = self.cost_critic.loss_and_risk(critic_td, self.alpha)
 
         # Actor (eq 3.13), with detached critics.
         action, log_prob = self._policy_sample(tensordict, self.actor_network_params)
+        q_pi = self._q_values(tensordict, self.qvalue_network_params, action=action, detach=True).min(0).values
         pi_td = tensordict.copy()
         pi_td.set(keys.action, action)
-        q_pi = self._q_values(pi_td, self.qvalue_network_params.detach()).min(0).values
         risk_pi = self.cost_critic.risk(pi_td, self.alpha, detach_params=True)
         with torch.no_grad():
-            risk_buffer = self.cost_critic.risk(tensordict, self.alpha)
             slack = self.cost_limit - risk_buffer.mean(0)
             damping = self.damping_scale * slack if self.damping_scale else torch.zeros_like(slack)
         penalty = ((omega - damping) * risk_pi).sum(-1, keepdim=True)

@@ -1,0 +1,175 @@
+r"""Tensor-level forwards of TensorDict modules with external parameters (a speed path for losses).
+
+A loss that holds its networks' parameters in :class:`~tensordict.TensorDict` s (as
+``LossModule.convert_to_functional`` does) normally runs a network with
+``params.to_module(net)`` and a TensorDict in and out. For small MLPs on a CPU that
+bookkeeping costs as much as the maths. :func:`functional_network` compiles the common
+structures (``Linear``, parameter-free modules, ``nn.Sequential`` / torchrl ``MLP``,
+input concatenation) into a plain function ``fn(param_list, *tensors)``; parameters are
+looked up once per call from the TensorDict by their recorded paths.
+
+Parameters with one leading ensemble dimension (``[E, out, in]`` weights, as
+``convert_to_functional(..., expand_dim=E)`` makes) run all members at once with batched
+matrix products; the output then has a leading ``E`` dimension.
+
+Anything not recognised returns ``None``: the caller keeps the generic TensorDict path.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+from torch import nn
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+Fn = Callable[..., torch.Tensor]
+
+
+def ensemble_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``x @ weight.T + bias``; a 3-d ``weight`` ``[E, out, in]`` maps ``x`` ``[B, in]`` or ``[E, B, in]`` to ``[E, B, out]``."""
+    if weight.ndim == 2:
+        return nn.functional.linear(x, weight, bias)
+    if x.ndim == 2:
+        x = x.unsqueeze(0)
+    if bias is None:
+        return torch.matmul(x, weight.transpose(-1, -2))
+    return torch.baddbmm(bias.unsqueeze(-2), x.expand(weight.shape[0], *x.shape[-2:]), weight.transpose(-1, -2))
+
+
+def _compile(module: nn.Module, prefix: tuple) -> tuple[Fn, list[tuple]] | None:
+    """Return ``(fn(params, *inputs), paths)`` for ``module`` or ``None`` if not recognised.
+
+    ``params`` is the list of tensors at ``paths`` (in order); ``fn`` reads its slice.
+    """
+    if isinstance(module, nn.Linear):
+        has_bias = module.bias is not None
+        paths = [prefix + ("weight",)] + ([prefix + ("bias",)] if has_bias else [])
+
+        def linear(params, x):
+            return ensemble_linear(x, params[0], params[1] if has_bias else None)
+
+        return linear, paths
+    if isinstance(module, nn.Sequential):
+        parts = []
+        paths: list[tuple] = []
+        for name, child in module.named_children():
+            compiled = _compile(child, prefix + (name,))
+            if compiled is None:
+                return None
+            fn, child_paths = compiled
+            parts.append((fn, len(paths), len(paths) + len(child_paths)))
+            paths.extend(child_paths)
+        concat = isinstance(module, MLP)
+
+        def sequential(params, *inputs):
+            if concat and len(inputs) > 1:
+                inputs = (torch.cat(inputs, -1),)
+            out = inputs
+            for fn, lo, hi in parts:
+                out = fn(params[lo:hi], *out)
+                if not isinstance(out, tuple):
+                    out = (out,)
+            return out[0] if len(out) == 1 else out
+
+        return sequential, paths
+    compile_hook = getattr(module, "compile_functional", None)
+    if compile_hook is not None:
+        return compile_hook(prefix)
+    if next(iter(module.parameters(recurse=True)), None) is None and next(iter(module.buffers()), None) is None:
+        return (lambda params, *inputs: module(*inputs)), []
+    return None
+
+
+class FunctionalNetwork:
+    """A compiled tensor-level forward of a ``TensorDictModule`` over an external parameter TensorDict.
+
+    Call ``net.params(td_params)`` to get the parameter list, then ``net(param_list, *inputs)``
+    with the module's ``in_keys`` as positional tensors.
+    """
+
+    def __init__(self, fn: Fn, paths: Sequence[tuple], in_keys, out_keys):
+        self.fn = fn
+        self.paths = list(paths)
+        self.in_keys = list(in_keys)
+        self.out_keys = list(out_keys)
+
+    def params(self, params, detach: bool = False) -> list[torch.Tensor]:
+        plist = [params.get(path) for path in self.paths]
+        if detach:
+            plist = [p.detach() for p in plist]
+        return plist
+
+    def __call__(self, plist, *inputs):
+        return self.fn(plist, *inputs)
+
+
+def functional_network(td_module: nn.Module) -> FunctionalNetwork | None:
+    """Compile a ``TensorDictModule`` (e.g. a ``ValueOperator`` over an ``MLP``); ``None`` if unsupported."""
+    inner = getattr(td_module, "module", None)
+    if inner is None or not hasattr(td_module, "in_keys") or not hasattr(td_module, "out_keys"):
+        return None
+    compiled = _compile(inner, ("module",))
+    if compiled is None:
+        return None
+    return FunctionalNetwork(compiled[0], compiled[1], td_module.in_keys, td_module.out_keys)
+
+
+def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor, low: torch.Tensor, high: torch.Tensor):
+    r"""Reparameterised sample and log-density of torchrl's ``TanhNormal(loc, scale, low, high, tanh_loc=False)``.
+
+    :math:`u = \mu + \sigma\epsilon`, :math:`a = m + h\tanh u` with :math:`m = (high+low)/2`,
+    :math:`h = (high-low)/2`, and
+
+    .. math:: \log p(a) = \log\mathcal N(u; \mu, \sigma) - 2(\log 2 - u - \mathrm{softplus}(-2u)) - \log h
+
+    summed over the action dimension (the change of variables through tanh and the rescale).
+    Returns ``(action, log_prob)`` with ``log_prob`` shaped ``[*B, 1]``.
+    """
+    eps = torch.randn_like(loc)
+    u = loc + scale * eps
+    half = (high - low) / 2
+    action = torch.tanh(u) * half + (high + low) / 2
+    log_normal = -0.5 * eps.pow(2) - scale.log() - 0.5 * torch.log(torch.tensor(2 * torch.pi, dtype=loc.dtype))
+    log_det = 2.0 * (torch.log(torch.tensor(2.0, dtype=loc.dtype)) - u - nn.functional.softplus(-2.0 * u)) + half.log()
+    log_prob = (log_normal - log_det).sum(-1, keepdim=True)
+    return action, log_prob
+
+
+class FunctionalTanhNormalActor:
+    """Tensor-level ``(action, log_prob)`` sampler of a :func:`~torchrl_safe.modules.build_tanh_normal_actor` actor."""
+
+    def __init__(self, net: FunctionalNetwork, low: torch.Tensor, high: torch.Tensor, in_key):
+        self.net = net
+        self.low = low
+        self.high = high
+        self.in_key = in_key
+        self.paths = net.paths
+
+    def params(self, params, detach: bool = False):
+        return self.net.params(params, detach)
+
+    def __call__(self, plist, observation: torch.Tensor):
+        loc, scale = self.net(plist, observation)
+        return tanh_normal_rsample(loc, scale, self.low.to(loc), self.high.to(loc))
+
+
+def functional_tanh_normal_actor(actor: nn.Module) -> FunctionalTanhNormalActor | None:
+    """Compile a ``ProbabilisticActor`` = (``TensorDictModule`` writing loc/scale, ``TanhNormal``); else ``None``."""
+    if not isinstance(actor, ProbabilisticActor) or len(actor.module) != 2:
+        return None
+    head, prob = actor.module[0], actor.module[1]
+    if getattr(prob, "distribution_class", None) is not TanhNormal:
+        return None
+    kwargs = dict(getattr(prob, "distribution_kwargs", {}))
+    if kwargs.pop("tanh_loc", True) or set(kwargs) - {"low", "high"}:
+        return None
+    if list(head.out_keys) != list(prob.in_keys) or len(head.in_keys) != 1:
+        return None
+    compiled = _compile(head.module, ("module", "0", "module"))
+    if compiled is None:
+        return None
+    net = FunctionalNetwork(compiled[0], compiled[1], head.in_keys, head.out_keys)
+    low = torch.as_tensor(kwargs.get("low", -1.0), dtype=torch.float32)
+    high = torch.as_tensor(kwargs.get("high", 1.0), dtype=torch.float32)
+    return FunctionalTanhNormalActor(net, low, high, head.in_keys[0])
