@@ -27,7 +27,8 @@ _NETWORK_KEYS = {
 _LOSS_KEYS = {
     "expected": (),
     "gaussian": ("mask_variance_target", "var_min", "var_max"),
-    "iqn": ("num_quantiles", "num_target_quantiles", "num_cvar_quantiles", "kappa", "fractions", "quantile_floor"),
+    "iqn": ("num_quantiles", "num_target_quantiles", "num_cvar_quantiles", "kappa", "fractions", "quantile_floor",
+             "share_fractions"),
 }
 
 

@@ -16,9 +16,10 @@ WCSAC-GS (section 3.3) and the quantile critic WCSAC-IQN (section 4.2).
 
 Costs are shaped ``[*B, M]`` for ``M`` constraints; so are the critic outputs and ``risk``.
 
-An actor loss that needs both the critic loss and :math:`\Gamma` at the buffer actions
-calls :meth:`CostCriticLoss.loss_and_risk`, which critics may override to share work
-between the two (the default calls ``forward`` then ``risk``).
+An actor loss that needs the critic loss, :math:`\Gamma` at the buffer actions and
+:math:`\Gamma` at the policy's actions calls :meth:`CostCriticLoss.loss_and_risks`, which
+critics may override to share work between the three (the default calls ``forward`` and
+``risk`` twice).
 """
 
 from __future__ import annotations
@@ -93,12 +94,25 @@ class CostCriticLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError
 
-    def loss_and_risk(self, tensordict: TensorDictBase, alpha: float) -> tuple[TensorDictBase, torch.Tensor]:
-        """``(forward(tensordict), risk(tensordict, alpha))`` with the risk detached (no graph)."""
+    def loss_and_risks(
+        self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float
+    ) -> tuple[TensorDictBase, torch.Tensor, torch.Tensor]:
+        """``(forward(td), risk(td, alpha), risk(td with policy_action, alpha, detach_params=True))``.
+
+        The buffer risk carries no graph; the policy risk carries gradients to
+        ``policy_action`` only.
+        """
         out = self(tensordict)
         with torch.no_grad():
-            risk = self.risk(tensordict, alpha)
-        return out, risk
+            risk_buffer = self.risk(tensordict, alpha)
+        pi_td = tensordict.copy()
+        pi_td.set(self.tensor_keys.action, policy_action)
+        return out, risk_buffer, self.risk(pi_td, alpha, detach_params=True)
+
+    def _policy_td(self, tensordict: TensorDictBase, policy_action: torch.Tensor) -> TensorDictBase:
+        pi_td = tensordict.copy()
+        pi_td.set(self.tensor_keys.action, policy_action)
+        return pi_td
 
     # -- shared helpers ----------------------------------------------------------------
     def _not_done(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -169,6 +183,7 @@ class ExpectedCostLoss(CostCriticLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._loss(tensordict)[0]
 
-    def loss_and_risk(self, tensordict: TensorDictBase, alpha: float):
+    def loss_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
         out, q = self._loss(tensordict)
-        return out, q.detach()
+        risk_pi = self.risk(self._policy_td(tensordict, policy_action), alpha, detach_params=True)
+        return out, q.detach(), risk_pi

@@ -135,7 +135,8 @@ class GaussianCostLoss(CostCriticLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._loss(tensordict)[0]
 
-    def loss_and_risk(self, tensordict: TensorDictBase, alpha: float):
+    def loss_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
         out, mean, var = self._loss(tensordict)
-        return out, gaussian_cvar(mean.detach(), var.detach(), alpha)
+        risk_pi = self.risk(self._policy_td(tensordict, policy_action), alpha, detach_params=True)
+        return out, gaussian_cvar(mean.detach(), var.detach(), alpha), risk_pi
 

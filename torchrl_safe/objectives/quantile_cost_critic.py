@@ -24,6 +24,12 @@ loss is :math:`\frac1N\sum_i\sum_j w'_j |\hat\tau_i - \mathbb 1\{\varrho_{ij}<0\
 mapped right end-points. ``quantile_floor`` clips the target and CVaR quantiles from below
 (the published code uses 1e-8; costs are non-negative).
 
+Fractions are drawn independently for every batch row by default (as in IQN).
+``share_fractions=True`` draws one set per update and uses it for every row: the loss and
+:math:`\Gamma` stay unbiased estimates of eq 4.3-4.4, and the fraction embedding is then
+computed for ``N`` fractions instead of ``B·N``, which makes the critic several times cheaper.
+Within one update the buffer and the policy :math:`\Gamma` share their tail fractions.
+
 With ``M`` constraints the network writes ``[*B, N, M]`` and the loss sums over constraints.
 """
 
@@ -82,6 +88,8 @@ class QuantileCostLoss(CostCriticLoss):
         kappa: the Huber threshold :math:`\kappa` (1); 0 gives the plain quantile loss.
         fractions: ``"uniform"`` (the dissertation) or ``"random_width"`` (published code).
         quantile_floor: a lower clip of target and CVaR quantiles, or ``None`` (default).
+        share_fractions: one draw of fractions per update for all batch rows instead of one
+            per row (faster; see the module docstring).
     """
 
     cost_network: TensorDictModule
@@ -98,6 +106,7 @@ class QuantileCostLoss(CostCriticLoss):
         kappa: float = 1.0,
         fractions: str = "uniform",
         quantile_floor: float | None = None,
+        share_fractions: bool = False,
     ):
         super().__init__(gamma=gamma)
         for name, value in (
@@ -123,6 +132,7 @@ class QuantileCostLoss(CostCriticLoss):
         self.kappa = float(kappa)
         self.fractions = fractions
         self.quantile_floor = None if quantile_floor is None else float(quantile_floor)
+        self.share_fractions = bool(share_fractions)
         self.observation_key, self.action_in_key = quantile_network.in_keys[0], quantile_network.in_keys[1]
         self.convert_to_functional(quantile_network, "cost_network", create_target_params=True)
         self._parts = net.compile_parts(("module",))
@@ -134,17 +144,28 @@ class QuantileCostLoss(CostCriticLoss):
     def _floor(self, z: torch.Tensor) -> torch.Tensor:
         return z if self.quantile_floor is None else z.clamp_min(self.quantile_floor)
 
-    def _tail_cvar(self, parts_params, features: torch.Tensor, alpha: float) -> torch.Tensor:
-        """Eq 4.4 from state-action features ``[*B, H]``: ``[*B, M]``."""
-        shape = (*features.shape[:-1], self.num_cvar_quantiles)
-        device = features.device
+    def _draw(self, batch, num: int, device, kind: str):
+        """Fractions ``[*B or 1s, num]``: ``kind`` is ``"online"``, ``"target"`` or ``"tail"``.
+
+        Returns ``(tau, weights)``; ``weights`` is ``None`` for uniform fractions.
+        """
+        shape = ((1,) * len(batch) if self.share_fractions else tuple(batch)) + (num,)
         if self.fractions == "uniform":
-            tau = (1.0 - alpha) + alpha * torch.rand(shape, device=device)
-            z = self._floor(self._parts.quantiles(parts_params, features, tau))
-            return z.mean(-2)
-        w, right, _ = random_width_fractions(shape, device=device)
-        z = self._floor(self._parts.quantiles(parts_params, features, (1.0 - alpha) + alpha * right))
-        return (w.unsqueeze(-1) * z).sum(-2)
+            return torch.rand(shape, device=device), None
+        w, right, mid = random_width_fractions(shape, device=device)
+        return (right if kind == "tail" else mid), w
+
+    def _tail(self, batch, device, alpha: float):
+        """Tail fractions for eq 4.4 and their averaging weights ``[..., K, 1]``."""
+        tau, w = self._draw(batch, self.num_cvar_quantiles, device, "tail")
+        tau = (1.0 - alpha) + alpha * tau
+        if w is None:
+            w = torch.full_like(tau, 1.0 / self.num_cvar_quantiles)
+        return tau, w.unsqueeze(-1)
+
+    def _cvar(self, parts_params, features, tau, w, embedding=None) -> torch.Tensor:
+        z = self._floor(self._parts.quantiles(parts_params, features, tau, embedding))
+        return (w * z).sum(-2)
 
     def quantiles(self, tensordict: TensorDictBase, tau: torch.Tensor, target: bool = False) -> torch.Tensor:
         """Quantile values ``[*B, N, M]`` at the batch's ``(s, a)`` and fractions ``tau`` ``[*B, N]``."""
@@ -156,7 +177,9 @@ class QuantileCostLoss(CostCriticLoss):
         """Eq 4.4 at the batch's ``(s, a)``, a fresh draw of ``num_cvar_quantiles`` tail fractions."""
         alpha = _check_alpha(alpha)
         p = self._parts.params(self.cost_network_params, detach=detach_params)
-        return self._tail_cvar(p, self._parts.features(p, *self._inputs(tensordict)), alpha)
+        features = self._parts.features(p, *self._inputs(tensordict))
+        tau, w = self._tail(features.shape[:-1], features.device, alpha)
+        return self._cvar(p, features, tau, w)
 
     def _loss(self, tensordict: TensorDictBase):
         parts = self._parts
@@ -165,13 +188,8 @@ class QuantileCostLoss(CostCriticLoss):
         features = parts.features(p, observation, action)
         batch = features.shape[:-1]
         device = features.device
-        if self.fractions == "uniform":
-            tau = torch.rand((*batch, self.num_quantiles), device=device)
-            tau_next = torch.rand((*batch, self.num_target_quantiles), device=device)
-            target_weight = None
-        else:
-            _, _, tau = random_width_fractions((*batch, self.num_quantiles), device=device)
-            target_weight, _, tau_next = random_width_fractions((*batch, self.num_target_quantiles), device=device)
+        tau, _ = self._draw(batch, self.num_quantiles, device, "online")
+        tau_next, target_weight = self._draw(batch, self.num_target_quantiles, device, "target")
         z = parts.quantiles(p, features, tau)  # [*B, N, M]
         with torch.no_grad():
             pt = parts.params(self.target_cost_network_params)
@@ -197,9 +215,14 @@ class QuantileCostLoss(CostCriticLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._loss(tensordict)[0]
 
-    def loss_and_risk(self, tensordict: TensorDictBase, alpha: float):
+    def loss_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
         alpha = _check_alpha(alpha)
         out, p, features = self._loss(tensordict)
+        detached = tuple([t.detach() for t in group] for group in p)
+        tau, w = self._tail(features.shape[:-1], features.device, alpha)
         with torch.no_grad():
-            risk = self._tail_cvar(p, features.detach(), alpha)
-        return out, risk
+            embedding = self._parts.embed(detached, tau)  # shared by both estimates
+            risk_buffer = self._cvar(detached, features.detach(), tau, w, embedding)
+        pi_features = self._parts.features(detached, tensordict.get(self.observation_key), policy_action)
+        risk_pi = self._cvar(detached, pi_features, tau, w, embedding)
+        return out, risk_buffer, risk_pi

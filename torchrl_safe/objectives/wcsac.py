@@ -278,17 +278,13 @@ class WCSACLoss(LossModule):
         q = self._q_values(tensordict, self.qvalue_network_params)
         loss_qvalue = weighted_mean(0.5 * (q - target.unsqueeze(0)).pow(2), weight) * self.num_qvalue_nets
 
-        # The cost critic's own loss given the same next actions, and Gamma at the buffer actions.
+        # Actor sample (eq 3.13) and the cost critic: its own loss given the same next
+        # actions, Gamma at the buffer actions and Gamma at the policy actions (detached critic).
+        action, log_prob = self._policy_sample(tensordict, self.actor_network_params)
         critic_td = tensordict.copy()
         critic_td.set("next", next_td)
-        cost_out, risk_buffer = self.cost_critic.loss_and_risk(critic_td, self.alpha)
-
-        # Actor (eq 3.13), with detached critics.
-        action, log_prob = self._policy_sample(tensordict, self.actor_network_params)
+        cost_out, risk_buffer, risk_pi = self.cost_critic.loss_and_risks(critic_td, action, self.alpha)
         q_pi = self._q_values(tensordict, self.qvalue_network_params, action=action, detach=True).min(0).values
-        pi_td = tensordict.copy()
-        pi_td.set(keys.action, action)
-        risk_pi = self.cost_critic.risk(pi_td, self.alpha, detach_params=True)
         with torch.no_grad():
             slack = self.cost_limit - risk_buffer.mean(0)
             damping = self.damping_scale * slack if self.damping_scale else torch.zeros_like(slack)

@@ -1,0 +1,324 @@
+r"""Gradient updates per second of SAC-Lag, WCSAC-GS and WCSAC-IQN against hand-written PyTorch twins.
+
+Setup (issue 3): batch 256, 2×256 ReLU networks, observation 60, action 2. Each of our
+updates is ``WCSACLoss`` forward + one backward of the summed losses + one Adam step
+(``loss.param_groups``) + ``SoftUpdate``. Its twin (:class:`HandwrittenWCSAC`) computes the
+same losses with plain tensors and lists of weights (separate twin critics, one fused
+backward, the same Adam groups, ``torch._foreach_lerp_`` for Polyak averaging).
+
+Configurations and implementations are measured interleaved, ``--repeats`` times, and the
+table shows medians. Targets: ours / twin >= 0.9 for each algorithm; the IQN step at most
+1.3x the GS step.
+
+    PYTHONPATH=. python benchmarks/update_speed.py [--repeats 7] [--updates 40]
+
+Measured with torch's default thread count; the machine may be shared, so read the ratios
+(measured side by side) rather than the absolute rates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torch.nn import functional as F
+from torchrl.objectives import SoftUpdate
+
+from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
+from torchrl_safe.objectives import WCSACLoss, make_cost_critic
+
+LOG2 = math.log(2.0)
+HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+# ----------------------------------------------------------------------------------------
+# The hand-written twin
+# ----------------------------------------------------------------------------------------
+def _mlp_params(sizes):
+    params = []
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        layer = nn.Linear(fan_in, fan_out)
+        params += [nn.Parameter(layer.weight.detach().clone()), nn.Parameter(layer.bias.detach().clone())]
+    return params
+
+
+def _mlp(x, params, activate_last: bool = False):
+    n = len(params) // 2
+    for i in range(n):
+        x = F.linear(x, params[2 * i], params[2 * i + 1])
+        if i < n - 1 or activate_last:
+            x = F.relu(x)
+    return x
+
+
+def _detached(params):
+    return [p.detach() for p in params]
+
+
+class HandwrittenWCSAC:
+    """The WCSAC maths with plain tensors: ``critic`` is ``"expected"``, ``"gaussian"`` or ``"iqn"``.
+
+    Parameters are lists of leaf tensors; :meth:`load_from` copies them from a ``WCSACLoss``
+    so that both compute the same numbers (used by the tests).
+    """
+
+    def __init__(self, critic, obs_dim, act_dim, hidden=(256, 256), cost_limit=0.5, alpha=1.0, gamma=0.99,
+                 damping=10.0, lr=1e-3, safety_lr_multiplier=1.0, tau=0.005, num_quantiles=20,
+                 num_target_quantiles=20, num_cvar_quantiles=20, kappa=1.0, embedding_dim=64,
+                 share_fractions=False):
+        h = list(hidden)
+        self.share = bool(share_fractions)
+        self.critic, self.alpha, self.gamma, self.damping, self.tau = critic, alpha, gamma, damping, tau
+        self.cost_limit = cost_limit
+        self.N, self.Np, self.K, self.kappa, self.emb = num_quantiles, num_target_quantiles, num_cvar_quantiles, kappa, embedding_dim
+        self.actor = _mlp_params([obs_dim, *h, 2 * act_dim])
+        self.q = [_mlp_params([obs_dim + act_dim, *h, 1]) for _ in range(2)]
+        if critic == "expected":
+            self.c = [_mlp_params([obs_dim + act_dim, *h, 1])]
+        elif critic == "gaussian":
+            self.c = [_mlp_params([obs_dim + act_dim, *h, 1]), _mlp_params([obs_dim + act_dim, *h, 1])]
+        else:
+            self.c = [_mlp_params([obs_dim + act_dim, *h]), _mlp_params([embedding_dim, h[-1]]), _mlp_params([h[-1], 1])]
+        self.q_t = [[p.detach().clone() for p in net] for net in self.q]
+        self.c_t = [[p.detach().clone() for p in net] for net in self.c]
+        self.raw_beta = nn.Parameter(torch.zeros(()))
+        self.raw_omega = nn.Parameter(torch.zeros(1))
+        self.target_entropy = -float(act_dim)
+        main = self.actor + [p for n in self.q for p in n] + [p for n in self.c for p in n] + [self.raw_beta]
+        self.optim = torch.optim.Adam([{"params": main, "lr": lr}, {"params": [self.raw_omega], "lr": lr * safety_lr_multiplier}])
+        self._online = [p for n in self.q + self.c for p in n]
+        self._target = [p for n in self.q_t + self.c_t for p in n]
+        self._freqs = math.pi * torch.arange(1, embedding_dim + 1, dtype=torch.float32)
+
+    def load_from(self, loss: WCSACLoss):
+        """Copy every parameter of ``loss`` (same architecture) into this twin."""
+        def flat(td):
+            return [t.detach() for t in td.values(True, True)]
+        with torch.no_grad():
+            for dst, src in zip(self.actor, flat(loss.actor_network_params)):
+                dst.copy_(src)
+            for i in range(2):
+                for dst, src in zip(self.q[i], flat(loss.qvalue_network_params)):
+                    dst.copy_(src[i])
+                for dst, src in zip(self.q_t[i], flat(loss.target_qvalue_network_params)):
+                    dst.copy_(src[i])
+            src_c = flat(loss.cost_critic.cost_network_params)
+            src_ct = flat(loss.cost_critic.target_cost_network_params)
+            for dst, src in zip([p for n in self.c for p in n], src_c):
+                dst.copy_(src)
+            for dst, src in zip([p for n in self.c_t for p in n], src_ct):
+                dst.copy_(src)
+            self.raw_beta.copy_(loss.raw_entropy_weight)
+            self.raw_omega.copy_(loss.raw_safety_weight)
+
+    # -- pieces -------------------------------------------------------------------------
+    def _sample(self, obs, params):
+        loc, log_std = _mlp(obs, params).chunk(2, -1)
+        scale = log_std.clamp(-20.0, 2.0).exp()
+        eps = torch.randn_like(loc)
+        u = loc + scale * eps
+        log_prob = (-0.5 * eps.pow(2) - scale.log() - HALF_LOG_2PI - 2.0 * (LOG2 - u - F.softplus(-2.0 * u))).sum(-1, keepdim=True)
+        return torch.tanh(u), log_prob  # bounds [-1, 1]
+
+    def _quantiles(self, params, feats, tau):
+        psi = F.relu(F.linear(torch.cos(tau.unsqueeze(-1) * self._freqs), params[1][0], params[1][1]))
+        return F.linear(feats.unsqueeze(-2) * psi, params[2][0], params[2][1])
+
+    def _cost_risk(self, sa, params, feats=None):
+        """Gamma at (s, a) = ``sa``, and the intermediate values needed by the critic loss."""
+        if self.critic == "expected":
+            q = _mlp(sa, params[0])
+            return q, q
+        if self.critic == "gaussian":
+            m = _mlp(sa, params[0])
+            v = F.softplus(_mlp(sa, params[1])).clamp(1e-8, 1e8)
+            if self.alpha == 1.0:
+                return m, (m, v)
+            z = math.sqrt(2.0) * torch.special.erfinv(torch.tensor(2.0 * self.alpha - 1.0, dtype=torch.float64)).item()
+            coef = math.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) / self.alpha
+            return m + coef * v.clamp_min(1e-12).sqrt(), (m, v)
+        raise ValueError(self.critic)
+
+    def update(self, td):
+        obs, act = td["observation"], td["action"]
+        nobs, rew, cost = td["next", "observation"], td["next", "reward"], td["next", "cost"]
+        nd = (~td["next", "terminated"]).float()
+        beta = F.softplus(self.raw_beta).detach()
+        omega = F.softplus(self.raw_omega).detach()
+        g = self.gamma
+        with torch.no_grad():
+            na, nlp = self._sample(nobs, self.actor)
+            nsa = torch.cat([nobs, na], -1)
+            nq = torch.min(_mlp(nsa, self.q_t[0]), _mlp(nsa, self.q_t[1]))
+            y = rew + g * nd * (nq - beta * nlp)
+        sa = torch.cat([obs, act], -1)
+        loss_q = 0.5 * (_mlp(sa, self.q[0]) - y).pow(2).mean() + 0.5 * (_mlp(sa, self.q[1]) - y).pow(2).mean()
+        a_pi, lp = self._sample(obs, self.actor)
+        sa_pi = torch.cat([obs, a_pi], -1)
+        cd = [_detached(n) for n in self.c]
+        if self.critic == "expected":
+            qc = _mlp(sa, self.c[0])
+            with torch.no_grad():
+                yc = cost + g * nd * _mlp(nsa, self.c_t[0])
+            loss_c = 0.5 * (qc - yc).pow(2).mean()
+            risk_buf = qc.detach()
+        elif self.critic == "gaussian":
+            qc = _mlp(sa, self.c[0])
+            vc = F.softplus(_mlp(sa, self.c[1])).clamp(1e-8, 1e8)
+            with torch.no_grad():
+                nm = _mlp(nsa, self.c_t[0])
+                nv = F.softplus(_mlp(nsa, self.c_t[1])).clamp(1e-8, 1e8)
+                ym = cost + g * nd * nm
+                yv = (cost.pow(2) + nd * (2 * g * cost * nm + g * g * (nv + nm.pow(2))) - qc.detach().pow(2)).clamp(1e-8, 1e8)
+            loss_c = 0.5 * (qc - ym).pow(2).mean() + 0.5 * (vc + yv - 2.0 * (vc * yv).sqrt()).mean()
+            if self.alpha == 1.0:
+                risk_buf = qc.detach()
+            else:
+                z = math.sqrt(2.0) * torch.special.erfinv(torch.tensor(2.0 * self.alpha - 1.0, dtype=torch.float64)).item()
+                coef = math.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) / self.alpha
+                risk_buf = (qc + coef * vc.clamp_min(1e-12).sqrt()).detach()
+        else:
+            feats = _mlp(sa, self.c[0], activate_last=True)
+            B = 1 if self.share else obs.shape[0]
+            tau = torch.rand(B, self.N)
+            tau_n = torch.rand(B, self.Np)
+            z = self._quantiles(self.c, feats, tau)
+            with torch.no_grad():
+                zt = self._quantiles(self.c_t, _mlp(nsa, self.c_t[0], activate_last=True), tau_n)
+                T = cost.unsqueeze(-2) + g * nd.unsqueeze(-2) * zt
+            rho = T.unsqueeze(-3) - z.unsqueeze(-2)
+            a = rho.abs()
+            hub = torch.where(a <= self.kappa, 0.5 * rho.pow(2), self.kappa * (a - 0.5 * self.kappa)) / self.kappa
+            w = (tau.unsqueeze(-1).unsqueeze(-1) - (rho.detach() < 0).float()).abs()
+            loss_c = (w * hub).mean(-2).sum(-2).sum(-1).mean()
+            tail = (1.0 - self.alpha) + self.alpha * torch.rand(B, self.K)
+            with torch.no_grad():
+                psi = F.relu(F.linear(torch.cos(tail.unsqueeze(-1) * self._freqs), cd[1][0], cd[1][1]))
+                risk_buf = F.linear(feats.detach().unsqueeze(-2) * psi, cd[2][0], cd[2][1]).mean(-2)
+            feats_pi = _mlp(sa_pi, cd[0], activate_last=True)
+            risk_pi = F.linear(feats_pi.unsqueeze(-2) * psi, cd[2][0], cd[2][1]).mean(-2)
+        if self.critic != "iqn":
+            risk_pi, _ = self._cost_risk(sa_pi, cd)
+        q_pi = torch.min(_mlp(sa_pi, _detached(self.q[0])), _mlp(sa_pi, _detached(self.q[1])))
+        slack = self.cost_limit - risk_buf.mean(0)
+        loss_pi = (beta * lp - q_pi + ((omega - self.damping * slack) * risk_pi).sum(-1, keepdim=True)).mean()
+        loss_beta = -(F.softplus(self.raw_beta) * (lp.detach() + self.target_entropy)).mean()
+        loss_omega = (F.softplus(self.raw_omega) * slack).sum()
+        total = loss_pi + loss_q + loss_c + loss_beta + loss_omega
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        self.optim.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target, self._online, self.tau)
+        return {"loss_actor": loss_pi, "loss_qvalue": loss_q, "loss_cost": loss_c, "loss_entropy": loss_beta, "loss_safety": loss_omega}
+
+
+# ----------------------------------------------------------------------------------------
+# Ours
+# ----------------------------------------------------------------------------------------
+class OursWCSAC:
+    """``WCSACLoss`` + Adam over ``param_groups`` + ``SoftUpdate``: one gradient update per :meth:`update`."""
+
+    def __init__(self, critic, obs_dim, act_dim, hidden=(256, 256), cost_limit=0.5, alpha=1.0, gamma=0.99,
+                 damping=10.0, lr=1e-3, safety_lr_multiplier=1.0, tau=0.005, **critic_cfg):
+        actor = build_tanh_normal_actor(obs_dim, act_dim, -1.0, 1.0, hidden)
+        qnet = build_state_action_critic(obs_dim, act_dim, hidden)
+        cost_critic = make_cost_critic(critic, obs_dim, act_dim, hidden, gamma=gamma, **critic_cfg)
+        self.loss = WCSACLoss(actor, qnet, cost_critic, cost_limit=cost_limit, alpha=alpha, gamma=gamma,
+                              damping_scale=damping, safety_lr_multiplier=safety_lr_multiplier, action_dim=act_dim)
+        self.optim = torch.optim.Adam(self.loss.param_groups(lr))
+        self.updater = SoftUpdate(self.loss, tau=tau)
+
+    def update(self, td):
+        out = self.loss(td)
+        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_cost"] + out["loss_entropy"] + out["loss_safety"]
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        self.optim.step()
+        self.updater.step()
+        return out
+
+
+def make_batch(batch_size, obs_dim, act_dim, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(batch_size, obs_dim, generator=g),
+            "action": torch.rand(batch_size, act_dim, generator=g) * 2 - 1,
+            "next": {
+                "observation": torch.randn(batch_size, obs_dim, generator=g),
+                "reward": torch.randn(batch_size, 1, generator=g),
+                "cost": torch.rand(batch_size, 1, generator=g),
+                "terminated": torch.rand(batch_size, 1, generator=g) < 0.01,
+                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
+            },
+        },
+        [batch_size],
+    )
+
+
+CONFIGS = {
+    "SAC-Lag": dict(critic="expected", alpha=1.0, safety_lr_multiplier=1.0),
+    "WCSAC-GS": dict(critic="gaussian", alpha=0.5, safety_lr_multiplier=50.0),
+    "WCSAC-IQN": dict(critic="iqn", alpha=0.5, safety_lr_multiplier=20.0),
+    "IQN-shared": dict(critic="iqn", alpha=0.5, safety_lr_multiplier=20.0, share_fractions=True),
+}
+
+
+def _rate(impl, batches, n):
+    for i in range(3):
+        impl.update(batches[i % len(batches)])
+    start = time.perf_counter()
+    for i in range(n):
+        impl.update(batches[i % len(batches)])
+    return n / (time.perf_counter() - start)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--updates", type=int, default=40, help="updates per timed block")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--obs", type=int, default=60)
+    parser.add_argument("--act", type=int, default=2)
+    parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    hidden = (args.hidden, args.hidden)
+    batches = [make_batch(args.batch, args.obs, args.act, seed=s) for s in range(4)]
+    impls = {}
+    for name, cfg in CONFIGS.items():
+        cfg = dict(cfg)
+        critic = cfg.pop("critic")
+        impls[(name, "ours")] = OursWCSAC(critic, args.obs, args.act, hidden, **cfg)
+        impls[(name, "twin")] = HandwrittenWCSAC(critic, args.obs, args.act, hidden, **cfg)
+    rates = {k: [] for k in impls}
+    for rep in range(args.repeats):
+        order = list(impls) if rep % 2 == 0 else list(reversed(list(impls)))
+        for key in order:
+            rates[key].append(_rate(impls[key], batches, args.updates))
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {args.batch}, "
+          f"obs {args.obs}, act {args.act}, hidden 2x{args.hidden}, {args.repeats} repeats x {args.updates} updates")
+    print(f"{'algorithm':<11} {'ours upd/s':>11} {'twin upd/s':>11} {'ours/twin':>10} {'target':>7}")
+    for name in CONFIGS:
+        ours, twin = med[(name, "ours")], med[(name, "twin")]
+        ratio = ours / twin
+        print(f"{name:<11} {ours:>11.1f} {twin:>11.1f} {ratio:>10.2f} {'ok' if ratio >= 0.9 else 'MISS':>7}")
+    step = {k: 1.0 / v for k, v in med.items()}
+    for iqn in ("WCSAC-IQN", "IQN-shared"):
+        ours = step[(iqn, "ours")] / step[("WCSAC-GS", "ours")]
+        twin = step[(iqn, "twin")] / step[("WCSAC-GS", "twin")]
+        print(f"{iqn} step / GS step: ours {ours:.2f} ({'ok' if ours <= 1.3 else 'MISS'}, target <= 1.3), twin {twin:.2f}")
+
+
+if __name__ == "__main__":
+    main()
