@@ -18,9 +18,6 @@ from torchrl_safe.objectives import (
     split_critic_config,
 )
 
-# Two shared cores: intra-op threads only add contention to these tiny problems.
-torch.set_num_threads(1)
-
 
 def transitions(obs, cost, terminated, next_obs=None, action_dim=1):
     B = obs.shape[0]

@@ -20,9 +20,6 @@ alphas = st.floats(min_value=0.02, max_value=1.0)
 means = st.floats(min_value=-50.0, max_value=50.0)
 stds = st.floats(min_value=0.01, max_value=20.0)
 
-# Two shared cores: intra-op threads only add contention to these tiny problems.
-torch.set_num_threads(1)
-
 
 def normal_icdf(tau: torch.Tensor) -> torch.Tensor:
     return math.sqrt(2.0) * torch.special.erfinv(2.0 * tau - 1.0)

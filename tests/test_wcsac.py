@@ -12,9 +12,6 @@ from benchmarks.update_speed import HandwrittenWCSAC, make_batch
 from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
 from torchrl_safe.objectives import SACLagLoss, WCSACLoss, make_cost_critic
 
-# Two shared cores: intra-op threads only add contention to these tiny problems.
-torch.set_num_threads(1)
-
 OBS, ACT, HID, B = 5, 2, (16, 16), 32
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_cost", "loss_entropy", "loss_safety")
 

@@ -1,3 +1,4 @@
+# @package _global_
 # WCSAC-GS (section 3.3.1): mean and variance networks, CVaR closed form (eq 3.4).
 critic:
   name: gaussian

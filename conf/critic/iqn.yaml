@@ -1,3 +1,4 @@
+# @package _global_
 # WCSAC-IQN (section 4.2): implicit quantile network, CVaR sample mean (eq 4.4).
 critic:
   name: iqn

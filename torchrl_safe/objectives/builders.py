@@ -18,7 +18,8 @@ from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss
 
 CRITICS = ("expected", "gaussian", "iqn")
 # Keys of a critic config node that configure WCSACLoss rather than the critic.
-LAGRANGIAN_KEYS = ("safety_lr_multiplier", "damping_scale", "init_safety_weight", "fixed_safety_weight")
+LAGRANGIAN_KEYS = ("name", "safety_lr_multiplier", "damping_scale", "init_safety_weight", "fixed_safety_weight")
+COST_CRITICS = CRITICS
 _NETWORK_KEYS = {
     "expected": (),
     "gaussian": ("var_min", "var_max"),
@@ -36,7 +37,7 @@ def split_critic_config(cfg: dict) -> tuple[str, dict, dict]:
     """Split a critic config node into ``(name, critic_kwargs, lagrangian_kwargs)``."""
     cfg = dict(cfg)
     name = cfg.pop("name", None)
-    lagrangian = {k: cfg.pop(k) for k in LAGRANGIAN_KEYS if k in cfg}
+    lagrangian = {k: cfg.pop(k) for k in LAGRANGIAN_KEYS if k in cfg and k != "name"}
     return name, cfg, lagrangian
 
 
@@ -46,8 +47,8 @@ def make_cost_critic(
     action_dim: int,
     hidden_sizes: Sequence[int] = (256, 256),
     gamma: float = 0.99,
-    num_constraints: int = 1,
     activation: str = "relu",
+    n_constraints: int = 1,
     **critic_cfg,
 ) -> CostCriticLoss:
     """A cost critic with fresh networks reading ``("observation", "action")``.
@@ -57,7 +58,7 @@ def make_cost_critic(
             (:class:`GaussianCostLoss`) or ``"iqn"`` (:class:`QuantileCostLoss`).
         observation_dim, action_dim, hidden_sizes, activation: the network shape.
         gamma: the cost discount factor.
-        num_constraints: ``M``, the number of costs.
+        n_constraints: ``M``, the number of costs.
         **critic_cfg: the critic's own settings (see ``conf/critic/<name>.yaml``);
             Lagrangian keys (``safety_lr_multiplier``, ``damping_scale``, ...) are ignored here.
     """
@@ -75,17 +76,17 @@ def make_cost_critic(
     loss_kwargs = {k: cfg[k] for k in _LOSS_KEYS[name] if k in cfg}
     if name == "expected":
         net = build_state_action_critic(
-            observation_dim, action_dim, hidden_sizes, activation, out_features=num_constraints, out_key="cost_value"
+            observation_dim, action_dim, hidden_sizes, activation, out_features=n_constraints, out_key="cost_value"
         )
         return ExpectedCostLoss(net, gamma=gamma)
     if name == "gaussian":
         net = build_gaussian_cost_critic(
-            observation_dim, action_dim, hidden_sizes, num_constraints, activation, **net_kwargs
+            observation_dim, action_dim, hidden_sizes, n_constraints, activation, **net_kwargs
         )
         return GaussianCostLoss(net, gamma=gamma, **loss_kwargs)
     if "head_hidden_sizes" in net_kwargs:
         net_kwargs["head_hidden_sizes"] = list(net_kwargs["head_hidden_sizes"] or [])
     net = build_quantile_cost_critic(
-        observation_dim, action_dim, hidden_sizes, num_constraints=num_constraints, activation=activation, **net_kwargs
+        observation_dim, action_dim, hidden_sizes, num_constraints=n_constraints, activation=activation, **net_kwargs
     )
     return QuantileCostLoss(net, gamma=gamma, **loss_kwargs)
