@@ -252,7 +252,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
         )
     d = float(cfg.cost_limit if cfg.cost_limit is not None else cfg.env.cost_limit)
     horizon = int(env.base_env.max_episode_steps)
-    d_bar = discounted_cost_limit(d, cfg.algo.gamma, horizon)
+    d_bar = discounted_cost_limit(d, cfg.algo.gamma, horizon, mode=cfg.env.get("cost_limit_mode", "initial"))
     actor, actor_net = build_actor(env, cfg.network)
     obs_dim, act_dim = actor_net["observation_dim"], actor_net["action_dim"]
     hidden, activation = list(cfg.network.hidden_sizes), cfg.network.get("activation", "relu")
