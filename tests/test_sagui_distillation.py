@@ -128,3 +128,27 @@ def test_decreg_decays_with_gradient_steps():
     loss = make_loss("decreg", kl_weight=1.0, decay_updates=4)
     weights = [loss(toy_batch(8))["kl_weight"].item() for _ in range(6)]
     assert weights == pytest.approx([1.0, 0.75, 0.5, 0.25, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("critic", ["gaussian", "iqn"])
+def test_risk_averse_student_with_any_cost_critic(critic):
+    from torchrl_safe.objectives import make_cost_critic
+
+    torch.manual_seed(0)
+    actor = build_tanh_normal_actor(1, 1, -1.0, 1.0, (8,))
+    q = build_state_action_critic(1, 1, (8,))
+    cost_critic = make_cost_critic(critic, 1, 1, (8,))
+    loss = DistillationLoss(actor, q, cost_critic, cost_limit=1.0, alpha=0.5, regularization="sagui", action_dim=1)
+    td = toy_batch(16)
+    td["next", "cost"] = torch.rand(16, 1)
+    outs = []
+    for scale in (1.0, 0.0):
+        torch.manual_seed(1)
+        b = td.clone()
+        b["importance_ratio"] = torch.full((16, 1), scale)
+        outs.append(loss(b))
+    assert outs[0]["loss_cost"].item() > 0
+    assert outs[1]["loss_cost"].item() == 0.0  # the ratios reach the cost critic's loss too
+    total = sum(v for k, v in outs[0].items() if k.startswith("loss"))
+    total.backward()
+    assert all(p.grad is not None for p in actor.parameters())
