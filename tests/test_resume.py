@@ -26,14 +26,15 @@ def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     ckpt = tmp_path / "checkpoint.pt"
     deadline = time.time() + 240
+    progress = tmp_path / "progress.csv"
+    # Kill once a checkpoint exists and log rows were written after it (they must not survive twice).
     while time.time() < deadline and proc.poll() is None:
-        if ckpt.exists():
+        logged = _frames(progress) if ckpt.exists() and progress.exists() else []
+        if logged and logged[-1] % 200 and logged[-1] > 200:
+            os.kill(proc.pid, signal.SIGKILL)
             break
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run finished before it could be killed: " + proc.stderr.read()[-2000:]
-    time.sleep(0.5)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+        time.sleep(0.02)
+    assert proc.wait() == -signal.SIGKILL, "the run finished before it could be killed: " + proc.stderr.read()[-2000:]
     killed_at = torch.load(ckpt, weights_only=False)["frames"]
     assert 0 < killed_at < total
     assert not (tmp_path / "eval.json").exists()

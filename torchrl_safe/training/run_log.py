@@ -54,12 +54,12 @@ class RunLogger:
             if self.path.exists():
                 self.path.unlink()
             scalars = self.run_dir / "logs" / experiment / "scalars"
-            for f in scalars.glob("*.csv") if scalars.exists() else []:
+            for f in scalars.rglob("*.csv") if scalars.exists() else []:
                 f.unlink()
         else:
             _truncate_csv(self.path, resume_frames, "frames")
             scalars = self.run_dir / "logs" / experiment / "scalars"
-            for f in scalars.glob("*.csv") if scalars.exists() else []:
+            for f in scalars.rglob("*.csv") if scalars.exists() else []:
                 _truncate_csv(f, resume_frames, 0)
         self.columns: list[str] | None = None
         if self.path.exists():
