@@ -247,10 +247,10 @@ def test_car_drives_forward_along_its_heading():
     env.reset()
     td = _carbutton_scene(env, agent=(-0.8, 0.0))
     start = td["agent_pos"][0].clone()
-    for _ in range(100):
+    for _ in range(50):  # 2 s at about 0.75 m/s, clear of every object
         td = _step(env, td, [1.0, 1.0])
     moved = td["agent_pos"][0] - start
-    assert moved[0] > 0.3 and abs(moved[1]) < 0.1
+    assert moved[0] > 1.2 and abs(moved[1]) < 0.05
 
 
 # ---------------------------------------------------------------------------------- reward

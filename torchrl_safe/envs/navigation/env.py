@@ -31,7 +31,13 @@ action sequence reproduce layouts and trajectories.
 
 Differences from Safety-Gym, for speed: the lidar reads the agent's frame from its planar yaw
 (not the full 3-D orientation, which only differs while the car tilts); gremlins are mocap
-bodies themselves (not free bodies welded to mocaps); a model is never rebuilt on reset.
+bodies themselves (not free bodies welded to mocaps); the inert goal and hazards are not in
+the physics model; resting vases sleep (MuJoCo island sleeping) until touched; a model is
+never rebuilt on reset. In the button task a goal button counts only outside the delay, and
+the next goal button is drawn uniformly among all buttons.
+
+Hand-placed scenes (tests, figures): :meth:`NavigationEnv.place`. Current layout as arrays:
+:meth:`NavigationEnv.layout` (used by :func:`~.render.draw_layout`).
 """
 
 from __future__ import annotations

@@ -15,7 +15,8 @@ observation order), its physics timestep, and how to read and write its planar p
   point collides only with vases, buttons and gremlins.
 * **car** (``timestep 0.004``): a free chassis (box 0.1 x 0.1 x 0.05 with front and rear
   bumpers), two driven wheels of radius 0.04 on hinges (damping 0.001) and a rear ball-joint
-  caster; about 0.030 kg. The wheel motors have gear 1, controls in [-1, 1] and force range
+  caster; about 0.030 kg. The wheels are spheres (one floor contact each instead of a
+  cylinder's two: fewer constraints, faster physics, the same rolling). The wheel motors have gear 1, controls in [-1, 1] and force range
   [-0.02, 0.02] (saturating for |a| >= 0.02). The car adds the caster's angular velocity (3)
   and orientation as a 3 x 3 rotation matrix (9) to the sensors. The geometry is this
   project's own (Safety-Gym's car XML is not reproduced); the wheel radius is chosen so that
@@ -117,12 +118,12 @@ _CAR_BODY = f"""
   <camera name="vision" pos="0 0 0.1" xyaxes="0 -1 0 0.4 0 1"/>
   <body name="left" pos="0.03 0.12 -0.022">
     <joint name="left" type="hinge" axis="0 1 0" damping="0.001"/>
-    <geom name="left" type="cylinder" size="0.04 0.015" quat="0.7071 0.7071 0 0" mass="0.003"
+    <geom name="left" type="sphere" size="0.04" mass="0.003"
           friction="1 0.01 0.01" rgba="0.2 0.2 0.2 1" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
   </body>
   <body name="right" pos="0.03 -0.12 -0.022">
     <joint name="right" type="hinge" axis="0 1 0" damping="0.001"/>
-    <geom name="right" type="cylinder" size="0.04 0.015" quat="0.7071 0.7071 0 0" mass="0.003"
+    <geom name="right" type="sphere" size="0.04" mass="0.003"
           friction="1 0.01 0.01" rgba="0.2 0.2 0.2 1" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
   </body>
   <body name="rear" pos="-0.07 0 -0.042">
