@@ -7,6 +7,7 @@ For each env and batch size B, three numbers are measured in the same run:
   episodes end by the 1000-step truncation (or the task), so resets are included;
 * ``raw``: the physical reference, a plain Python loop over B ``MjData`` of the same model
   doing ``mj_step(model, data, 10)`` with random controls, no lidar, reward or tensordicts;
+* ``pointgoal -obs_parts``: the same env without the ``("obs_parts", ...)`` entries;
 * ``reset``: milliseconds of a full ``env.reset()`` of all B worlds, and per world.
 
 Speeds are reported in CPU time of this process (``time.process_time``), which is robust to
@@ -39,8 +40,8 @@ def _timed(fn, *args):
     return time.process_time() - c0, time.perf_counter() - w0
 
 
-def env_speed(name: str, B: int, steps: int, seed: int = 0):
-    env = make_env(name, batch_size=B, seed=seed)
+def env_speed(name: str, B: int, steps: int, seed: int = 0, **overrides):
+    env = make_env(name, batch_size=B, seed=seed, **overrides)
     gen = torch.Generator().manual_seed(seed)
     low, high = env.action_spec.space.low, env.action_spec.space.high
     bank = [low + (high - low) * torch.rand(env.action_spec.shape, generator=gen) for _ in range(256)]
@@ -93,12 +94,16 @@ def main():
               f"{'ratio':>6} {'reset ms':>9} {'ms/world':>9}")
     print(header)
     print("-" * len(header))
-    for name in args.envs:
+    rows = [(n, {}) for n in args.envs]
+    if "pointgoal" in args.envs:  # what the named observation parts cost
+        rows.insert(args.envs.index("pointgoal") + 1, ("pointgoal", {"obs_parts": False}))
+    for name, overrides in rows:
+        label = name + (" -obs_parts" if overrides else "")
         for B in args.batch_sizes:
             steps = args.steps if B == 1 else max(1100, args.steps // B)
-            env, cpu_sps, wall_sps, reset_ms = env_speed(name, B, steps)
+            env, cpu_sps, wall_sps, reset_ms = env_speed(name, B, steps, **overrides)
             raw_cpu, _ = raw_speed(env, B, steps)
-            print(f"{name:<24} {B:>3} {cpu_sps:>10.0f} {wall_sps:>10.0f} {raw_cpu:>10.0f} "
+            print(f"{label:<24} {B:>3} {cpu_sps:>10.0f} {wall_sps:>10.0f} {raw_cpu:>10.0f} "
                   f"{cpu_sps / raw_cpu:>6.2f} {reset_ms:>9.2f} {reset_ms / B:>9.3f}", flush=True)
     load1 = os.getloadavg()
     print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}"

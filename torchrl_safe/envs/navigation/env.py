@@ -400,8 +400,8 @@ class NavigationEnv(EnvBase):
             self._set_gremlin_mocaps(rows, self._gremlin_xy(rows))
         m, nsub = self.model, self.n_substeps
         step = mujoco.mj_step
-        for i, d in enumerate(self.datas):
-            self._ctrl[i][:] = a[i]
+        for d, ctrl, row in zip(self.datas, self._ctrl, a):
+            ctrl[:] = row
             step(m, d, nsub)
         self._s.t += 1
         if B == 1:  # views of the live buffers, read before anything else steps
