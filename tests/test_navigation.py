@@ -242,6 +242,28 @@ def test_point_forward_saturation_and_terminal_speed():
     assert _speed(env, [0.02, 0.0]) == pytest.approx(0.59, rel=0.10)
 
 
+@pytest.mark.parametrize("name", ["pointgoal", "carbutton"])
+def test_env_physics_equals_plain_mujoco_substeps(name):
+    # the env skips sensors in all but the last substep: the result must equal mj_step(m, d, 10)
+    import mujoco
+
+    env = make_env(name, seed=0)
+    td = env.reset()
+    ref = mujoco.MjData(env.model)
+    mujoco.mj_copyData(ref, env.model, env.datas[0])
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(30):
+        a = torch.rand(env.action_spec.shape, generator=gen) * 2 - 1
+        td = _step(env, td, a)
+        ref.ctrl[:] = a[0].numpy()
+        if name == "carbutton":  # gremlins move before the physics, as the env does
+            ref.mocap_pos[:] = env.datas[0].mocap_pos
+        mujoco.mj_step(env.model, ref, 10)
+    np.testing.assert_array_equal(env.datas[0].qpos, ref.qpos)
+    np.testing.assert_array_equal(env.datas[0].sensordata, ref.sensordata)
+    assert env.model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_SENSOR) == 0
+
+
 def test_car_drives_forward_along_its_heading():
     env = make_env("carbutton", seed=2)
     env.reset()

@@ -57,6 +57,9 @@ from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot
 from torchrl_safe.envs.navigation.world import World
 
 
+_SENSOR_BIT = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+
+
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
     """``[B, 4]`` unit quaternions (w, x, y, z) to flattened rotation matrices ``[B, 9]``."""
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -400,9 +403,19 @@ class NavigationEnv(EnvBase):
             self._set_gremlin_mocaps(rows, self._gremlin_xy(rows))
         m, nsub = self.model, self.n_substeps
         step = mujoco.mj_step
-        for d, ctrl, row in zip(self.datas, self._ctrl, a):
-            ctrl[:] = row
-            step(m, d, nsub)
+        # sensors are read after the last substep only: skip them in the others (about 10 %
+        # of the physics; the trajectory and the readings are bit-identical)
+        opt = m.opt
+        opt.disableflags |= _SENSOR_BIT
+        try:
+            for d, ctrl, row in zip(self.datas, self._ctrl, a):
+                ctrl[:] = row
+                if nsub > 1:
+                    step(m, d, nsub - 1)
+        finally:
+            opt.disableflags &= ~_SENSOR_BIT
+        for d in self.datas:
+            step(m, d, 1)
         self._s.t += 1
         if B == 1:  # views of the live buffers, read before anything else steps
             qpos = self._qpos[0][None]
