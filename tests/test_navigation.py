@@ -62,6 +62,12 @@ def test_observation_order_pointgoal_and_carbutton():
     torch.testing.assert_close(m @ m.T, torch.eye(3), atol=1e-5, rtol=0)
 
 
+def test_lidar_bins_override():
+    assert make_env("pointgoal", lidar_bins=8).obs_dim == 36
+    assert make_env("carbutton", lidar_bins=8).obs_dim == 56
+    assert make_env("static", lidar_bins=8).obs_dim == 12 + 16
+
+
 def test_guide_obs_is_student_obs_without_goal_lidar():
     student, guide = make_env("sagui_dynamic"), make_env("sagui_dynamic_guide")
     assert guide.obs_part_names == [n for n in student.obs_part_names if n != "goal_lidar"]
