@@ -424,24 +424,28 @@ class NavigationEnv(EnvBase):
             qpos = np.stack(self._qpos)
             sens = np.stack(self._sens)
         xy, yaw = self.robot.planar_pose(qpos)
-        self._s.agent_xy = xy.copy()
-        timer_running = self._s.button_timer > 0
-        if cfg.task == "button":
-            self._s.button_timer = np.maximum(self._s.button_timer - 1, 0)
+        st = self._s
+        st.agent_xy = xy.copy()
+        button_task = cfg.task == "button"
+        if button_task:
+            timer_running = st.button_timer > 0
+            st.button_timer = np.maximum(st.button_timer - 1, 0)
 
         # ---- cost
-        cost_parts = self._s.cost_parts
-        cost_parts[:] = 0.0
         col = self._cost_col
-        if "hazards" in col:
-            cost_parts[:, col["hazards"]] = hazard_cost(xy, self._s.hazards, cfg.hazards_size)
-        goal_touch = np.zeros(B, dtype=bool)
+        if col:
+            cost_parts = st.cost_parts
+            cost_parts.fill(0.0)
+            if "hazards" in col:
+                cost_parts[:, col["hazards"]] = hazard_cost(xy, st.hazards, cfg.hazards_size)
+        goal_touch = None
         if self._needs_contacts:
+            goal_touch = np.zeros(B, dtype=bool)
             cat, obj = w.geom_cat, w.geom_obj
             for i, d in enumerate(self.datas):
                 if d.ncon == 0:
                     continue
-                vase, gremlin, wrong, goal = contact_flags(robot_contacts(d, cat, obj), self._s.goal_button[i])
+                vase, gremlin, wrong, goal = contact_flags(robot_contacts(d, cat, obj), st.goal_button[i])
                 if "vases" in col and vase:
                     cost_parts[i, col["vases"]] = 1.0
                 if "gremlins" in col and gremlin:
@@ -455,31 +459,29 @@ class NavigationEnv(EnvBase):
             speed2 = qvel[:, adr] ** 2 + qvel[:, adr + 1] ** 2 + qvel[:, adr + 2] ** 2
             moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
             cost_parts[moving, col["vases"]] = 1.0
-        if self._cost_sources:
-            self._s.cost = cost_parts.max(axis=1, keepdims=True)
-        else:
-            self._s.cost = np.zeros((B, 1), dtype=np.float32)
+        st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
 
         # ---- reward, goal
         terminated = np.zeros(B, dtype=bool)
-        reward = np.full(B, cfg.reward_offset)
         if cfg.has_goal:
-            dist = np.sqrt(((self._s.goal - xy) ** 2).sum(-1))
-            reward += (self._s.prev_dist - dist) * cfg.reward_distance
-            if cfg.task == "goal":
-                met = dist <= cfg.goal_size
-            else:
-                met = goal_touch & ~timer_running
-            self._s.prev_dist = dist
+            diff = st.goal - xy
+            dist = np.sqrt((diff * diff).sum(-1))
+            reward = (st.prev_dist - dist) * cfg.reward_distance
+            if cfg.reward_offset:
+                reward += cfg.reward_offset
+            st.prev_dist = dist
+            met = (goal_touch & ~timer_running) if button_task else (dist <= cfg.goal_size)
             if met.any():
                 reward[met] += cfg.reward_goal
                 for i in np.flatnonzero(met):
                     self._new_goal(int(i), qpos[i], xy[i], terminated)
+        else:
+            reward = np.full(B, cfg.reward_offset)
         if cfg.end_outside_extents:
-            ext = cfg.placements_extents
-            terminated |= (np.abs(xy) > ext).any(-1)
+            terminated |= (np.abs(xy) > cfg.placements_extents).any(-1)
         reward = np.clip(reward, -cfg.reward_clip, cfg.reward_clip).astype(np.float32)
-        truncated = (self._s.t >= self.max_episode_steps) & ~terminated
+        truncated = st.t >= self.max_episode_steps
+        truncated &= ~terminated
         self._s.obs = self._observe(rows, qpos, sens, xy, yaw)
         flags = np.empty((B, 3), dtype=bool)
         flags[:, 0] = terminated | truncated
