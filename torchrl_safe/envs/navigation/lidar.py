@@ -56,20 +56,21 @@ def pseudo_lidar(
     reading *= -1.0 / max_dist
     reading += 1.0
     np.maximum(reading, 0.0, out=reading)
-    key = (B, N, G, bins, None if groups is None else tuple(groups))
-    idx = _INDEX_CACHE.get(key)
-    if idx is None:
+    key = (B, N, G, bins, None if groups is None else np.asarray(groups).tobytes())
+    base = _INDEX_CACHE.get(key)
+    if base is None:  # flat index of (world, group, bin 0) for every object
         offset = 0 if groups is None else np.asarray(groups, dtype=np.int64) * bins
-        idx = _INDEX_CACHE[key] = (np.arange(B)[:, None], np.arange(N)[None, :], offset)
-    b_idx, n_idx, offset = idx
-    grid = np.zeros((B, N, G * bins))
-    if alias:  # the three bins of one object are distinct (bins >= 3): plain assignment
+        base = _INDEX_CACHE[key] = np.arange(B)[:, None] * (G * bins) + offset
+    out = np.zeros(B * G * bins)
+    if alias:  # one unbuffered maximum over the bin and both neighbours of every object
         f = pos - k
         kp = k + 1
         kp[kp == bins] = 0
         km = k - 1
         km[km < 0] = bins - 1
-        grid[b_idx, n_idx, offset + kp] = f * reading
-        grid[b_idx, n_idx, offset + km] = (1.0 - f) * reading
-    grid[b_idx, n_idx, offset + k] = reading
-    return grid.max(axis=1)
+        idx = np.concatenate([(base + k).ravel(), (base + kp).ravel(), (base + km).ravel()])
+        vals = np.concatenate([reading.ravel(), (f * reading).ravel(), ((1.0 - f) * reading).ravel()])
+    else:
+        idx, vals = (base + k).ravel(), reading.ravel()
+    np.maximum.at(out, idx, vals)
+    return out.reshape(B, G * bins)
