@@ -388,3 +388,21 @@ def test_bad_settings_raise_clear_errors():
         make_env("pointgoal", hazard_num=3)
     with pytest.raises(ValueError, match="robot"):
         NavigationEnv(NavConfig(robot="drone"))
+
+
+def test_collector_with_partial_resets():
+    from torchrl.collectors import Collector
+
+    env = make_env("pointgoal", batch_size=3, seed=0, max_episode_steps=20)
+    collector = Collector(env, policy=None, frames_per_batch=60, total_frames=120)
+    batches = list(collector)
+    collector.shutdown()
+    data = batches[-1]
+    assert data.batch_size == (3, 20)
+    trunc = data["next", "truncated"]
+    assert trunc.sum() == 3 and trunc[:, -1].all()  # steps 21..40 of each world: one truncation each
+    # after a truncation the world starts afresh: zero cost, a new layout
+    first = batches[-1][:, 0]
+    last_prev = batches[0][:, -1]
+    assert not torch.equal(first["observation"], last_prev["next", "observation"])
+    assert (first["cost"] == 0).all()
