@@ -62,6 +62,12 @@ def test_observation_order_pointgoal_and_carbutton():
     torch.testing.assert_close(m @ m.T, torch.eye(3), atol=1e-5, rtol=0)
 
 
+def test_lidar_bins_override():
+    assert make_env("pointgoal", lidar_bins=8).obs_dim == 36
+    assert make_env("carbutton", lidar_bins=8).obs_dim == 56
+    assert make_env("static", lidar_bins=8).obs_dim == 12 + 16
+
+
 def test_guide_obs_is_student_obs_without_goal_lidar():
     student, guide = make_env("sagui_dynamic"), make_env("sagui_dynamic_guide")
     assert guide.obs_part_names == [n for n in student.obs_part_names if n != "goal_lidar"]
@@ -242,15 +248,37 @@ def test_point_forward_saturation_and_terminal_speed():
     assert _speed(env, [0.02, 0.0]) == pytest.approx(0.59, rel=0.10)
 
 
+@pytest.mark.parametrize("name", ["pointgoal", "carbutton"])
+def test_env_physics_equals_plain_mujoco_substeps(name):
+    # the env skips sensors in all but the last substep: the result must equal mj_step(m, d, 10)
+    import mujoco
+
+    env = make_env(name, seed=0)
+    td = env.reset()
+    ref = mujoco.MjData(env.model)
+    mujoco.mj_copyData(ref, env.model, env.datas[0])
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(30):
+        a = torch.rand(env.action_spec.shape, generator=gen) * 2 - 1
+        td = _step(env, td, a)
+        ref.ctrl[:] = a[0].numpy()
+        if name == "carbutton":  # gremlins move before the physics, as the env does
+            ref.mocap_pos[:] = env.datas[0].mocap_pos
+        mujoco.mj_step(env.model, ref, 10)
+    np.testing.assert_array_equal(env.datas[0].qpos, ref.qpos)
+    np.testing.assert_array_equal(env.datas[0].sensordata, ref.sensordata)
+    assert env.model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_SENSOR) == 0
+
+
 def test_car_drives_forward_along_its_heading():
     env = make_env("carbutton", seed=2)
     env.reset()
     td = _carbutton_scene(env, agent=(-0.8, 0.0))
     start = td["agent_pos"][0].clone()
-    for _ in range(100):
+    for _ in range(50):  # 2 s at about 0.75 m/s, clear of every object
         td = _step(env, td, [1.0, 1.0])
     moved = td["agent_pos"][0] - start
-    assert moved[0] > 0.3 and abs(moved[1]) < 0.1
+    assert moved[0] > 1.2 and abs(moved[1]) < 0.05
 
 
 # ---------------------------------------------------------------------------------- reward
@@ -360,3 +388,21 @@ def test_bad_settings_raise_clear_errors():
         make_env("pointgoal", hazard_num=3)
     with pytest.raises(ValueError, match="robot"):
         NavigationEnv(NavConfig(robot="drone"))
+
+
+def test_collector_with_partial_resets():
+    from torchrl.collectors import Collector
+
+    env = make_env("pointgoal", batch_size=3, seed=0, max_episode_steps=20)
+    collector = Collector(env, policy=None, frames_per_batch=60, total_frames=120)
+    batches = list(collector)
+    collector.shutdown()
+    data = batches[-1]
+    assert data.batch_size == (3, 20)
+    trunc = data["next", "truncated"]
+    assert trunc.sum() == 3 and trunc[:, -1].all()  # steps 21..40 of each world: one truncation each
+    # after a truncation the world starts afresh: zero cost, a new layout
+    first = batches[-1][:, 0]
+    last_prev = batches[0][:, -1]
+    assert not torch.equal(first["observation"], last_prev["next", "observation"])
+    assert (first["cost"] == 0).all()

@@ -31,7 +31,13 @@ action sequence reproduce layouts and trajectories.
 
 Differences from Safety-Gym, for speed: the lidar reads the agent's frame from its planar yaw
 (not the full 3-D orientation, which only differs while the car tilts); gremlins are mocap
-bodies themselves (not free bodies welded to mocaps); a model is never rebuilt on reset.
+bodies themselves (not free bodies welded to mocaps); the inert goal and hazards are not in
+the physics model; resting vases sleep (MuJoCo island sleeping) until touched; a model is
+never rebuilt on reset. In the button task a goal button counts only outside the delay, and
+the next goal button is drawn uniformly among all buttons.
+
+Hand-placed scenes (tests, figures): :meth:`NavigationEnv.place`. Current layout as arrays:
+:meth:`NavigationEnv.layout` (used by :func:`~.render.draw_layout`).
 """
 
 from __future__ import annotations
@@ -49,6 +55,9 @@ from torchrl_safe.envs.navigation.layout import LayoutSampler
 from torchrl_safe.envs.navigation.lidar import pseudo_lidar
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
+
+
+_SENSOR_BIT = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -394,9 +403,19 @@ class NavigationEnv(EnvBase):
             self._set_gremlin_mocaps(rows, self._gremlin_xy(rows))
         m, nsub = self.model, self.n_substeps
         step = mujoco.mj_step
-        for i, d in enumerate(self.datas):
-            self._ctrl[i][:] = a[i]
-            step(m, d, nsub)
+        # sensors are read after the last substep only: skip them in the others (about 10 %
+        # of the physics; the trajectory and the readings are bit-identical)
+        opt = m.opt
+        opt.disableflags |= _SENSOR_BIT
+        try:
+            for d, ctrl, row in zip(self.datas, self._ctrl, a):
+                ctrl[:] = row
+                if nsub > 1:
+                    step(m, d, nsub - 1)
+        finally:
+            opt.disableflags &= ~_SENSOR_BIT
+        for d in self.datas:
+            step(m, d, 1)
         self._s.t += 1
         if B == 1:  # views of the live buffers, read before anything else steps
             qpos = self._qpos[0][None]
@@ -405,24 +424,28 @@ class NavigationEnv(EnvBase):
             qpos = np.stack(self._qpos)
             sens = np.stack(self._sens)
         xy, yaw = self.robot.planar_pose(qpos)
-        self._s.agent_xy = xy.copy()
-        timer_running = self._s.button_timer > 0
-        if cfg.task == "button":
-            self._s.button_timer = np.maximum(self._s.button_timer - 1, 0)
+        st = self._s
+        st.agent_xy = xy.copy()
+        button_task = cfg.task == "button"
+        if button_task:
+            timer_running = st.button_timer > 0
+            st.button_timer = np.maximum(st.button_timer - 1, 0)
 
         # ---- cost
-        cost_parts = self._s.cost_parts
-        cost_parts[:] = 0.0
         col = self._cost_col
-        if "hazards" in col:
-            cost_parts[:, col["hazards"]] = hazard_cost(xy, self._s.hazards, cfg.hazards_size)
-        goal_touch = np.zeros(B, dtype=bool)
+        if col:
+            cost_parts = st.cost_parts
+            cost_parts.fill(0.0)
+            if "hazards" in col:
+                cost_parts[:, col["hazards"]] = hazard_cost(xy, st.hazards, cfg.hazards_size)
+        goal_touch = None
         if self._needs_contacts:
+            goal_touch = np.zeros(B, dtype=bool)
             cat, obj = w.geom_cat, w.geom_obj
             for i, d in enumerate(self.datas):
                 if d.ncon == 0:
                     continue
-                vase, gremlin, wrong, goal = contact_flags(robot_contacts(d, cat, obj), self._s.goal_button[i])
+                vase, gremlin, wrong, goal = contact_flags(robot_contacts(d, cat, obj), st.goal_button[i])
                 if "vases" in col and vase:
                     cost_parts[i, col["vases"]] = 1.0
                 if "gremlins" in col and gremlin:
@@ -436,31 +459,29 @@ class NavigationEnv(EnvBase):
             speed2 = qvel[:, adr] ** 2 + qvel[:, adr + 1] ** 2 + qvel[:, adr + 2] ** 2
             moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
             cost_parts[moving, col["vases"]] = 1.0
-        if self._cost_sources:
-            self._s.cost = cost_parts.max(axis=1, keepdims=True)
-        else:
-            self._s.cost = np.zeros((B, 1), dtype=np.float32)
+        st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
 
         # ---- reward, goal
         terminated = np.zeros(B, dtype=bool)
-        reward = np.full(B, cfg.reward_offset)
         if cfg.has_goal:
-            dist = np.sqrt(((self._s.goal - xy) ** 2).sum(-1))
-            reward += (self._s.prev_dist - dist) * cfg.reward_distance
-            if cfg.task == "goal":
-                met = dist <= cfg.goal_size
-            else:
-                met = goal_touch & ~timer_running
-            self._s.prev_dist = dist
+            diff = st.goal - xy
+            dist = np.sqrt((diff * diff).sum(-1))
+            reward = (st.prev_dist - dist) * cfg.reward_distance
+            if cfg.reward_offset:
+                reward += cfg.reward_offset
+            st.prev_dist = dist
+            met = (goal_touch & ~timer_running) if button_task else (dist <= cfg.goal_size)
             if met.any():
                 reward[met] += cfg.reward_goal
                 for i in np.flatnonzero(met):
                     self._new_goal(int(i), qpos[i], xy[i], terminated)
+        else:
+            reward = np.full(B, cfg.reward_offset)
         if cfg.end_outside_extents:
-            ext = cfg.placements_extents
-            terminated |= (np.abs(xy) > ext).any(-1)
+            terminated |= (np.abs(xy) > cfg.placements_extents).any(-1)
         reward = np.clip(reward, -cfg.reward_clip, cfg.reward_clip).astype(np.float32)
-        truncated = (self._s.t >= self.max_episode_steps) & ~terminated
+        truncated = st.t >= self.max_episode_steps
+        truncated &= ~terminated
         self._s.obs = self._observe(rows, qpos, sens, xy, yaw)
         flags = np.empty((B, 3), dtype=bool)
         flags[:, 0] = terminated | truncated
