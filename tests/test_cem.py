@@ -1,0 +1,139 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, ValueOperator
+
+from torchrl_safe.envs import make_env
+from torchrl_safe.estimators import knn_entropy, knn_graph
+from torchrl_safe.modules import build_gaussian_actor, load_policy, save_policy
+from torchrl_safe.objectives import CEMLoss, KNNTrustRegion, MEPOLLoss, mean_episode_cost
+
+
+def _setup(n=6, T=40, cost=True, seed=0):
+    torch.manual_seed(seed)
+    env = make_env("basicnav", batch_size=n, seed=seed, max_episode_steps=T, start_center=(-0.2, -0.2))
+    actor = build_gaussian_actor(2, 2, (16, 16))
+    if cost:
+        vnet = ValueOperator(MLP(in_features=2, out_features=1, num_cells=[16]), in_keys=["observation"],
+                             out_keys=["cost_value"])
+        loss = CEMLoss(actor, vnet, k=4, cost_limit=1.0, safety_lr=0.5, initial_safety_weight=1.0)
+    else:
+        loss = MEPOLLoss(actor, k=4)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        td = env.rollout(T, actor, break_when_any_done=False)
+    return env, actor, loss, td
+
+
+def test_safety_weight_update_rule():
+    _, _, loss, _ = _setup()
+    loss.safety_weight.fill_(0.0)
+    loss.safety_lr, loss.cost_limit = 0.1, 10.0
+    assert loss.update_safety_weight(15.0).item() == pytest.approx(0.5)  # 0 + 0.1 (15 - 10)
+    assert loss.update_safety_weight(torch.tensor([12.0, 14.0])).item() == pytest.approx(0.8)  # mean cost 13
+    assert loss.update_safety_weight(0.0).item() == 0.0  # max(0, 0.8 - 1.0)
+    mepol = MEPOLLoss(build_gaussian_actor(2, 2, (8,)), k=3)
+    assert mepol.update_safety_weight(100.0).item() == 0.0
+
+
+def test_mean_episode_cost_counts_episodes():
+    cost = torch.tensor([[1.0, 0.0, 1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]).unsqueeze(-1)
+    done = torch.tensor([[False, True, False, False], [False, False, False, True]])
+    # row 0 holds two episodes (cost 1 and 2), row 1 one (cost 1)
+    assert mean_episode_cost(cost, done).item() == pytest.approx(4 / 3)
+
+
+def test_on_policy_loss_kl_zero_entropy_matches_and_gradients_flow():
+    _, actor, loss, td = _setup()
+    loss.prepare(td)
+    out = loss(td)
+    assert out["kl"].item() == pytest.approx(0.0, abs=1e-6)
+    x = td["next", "observation"].flatten(0, 1)
+    assert out["entropy"].item() == pytest.approx(knn_entropy(knn_graph(x, 4)).item(), abs=1e-4)
+    (out["loss_entropy"] + out["loss_cost"]).backward()
+    grads = {n: p.grad for n, p in actor.named_parameters()}
+    assert all(g is not None and g.abs().sum() > 0 for n, g in grads.items() if "log_std" in n)
+    assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if "weight" in n)
+
+
+def test_cost_term_and_its_gradient():
+    _, actor, loss, td = _setup()
+    opt = torch.optim.Adam(loss.cost_value_network.parameters(), lr=1e-2)
+    loss.fit_cost_value(td, opt, steps=5, batch_size=64)
+    loss.prepare(td)
+    assert td["cost_advantage"].shape == (*td.batch_size, 1)
+    td.set("cost_advantage", torch.ones_like(td["cost_advantage"]))  # every action looks costly
+    out = loss(td)
+    # on-policy the surrogate is the mean advantage, and it is weighted by omega
+    assert out["cost_surrogate"].item() == pytest.approx(1.0, abs=1e-5)
+    assert out["loss_cost"].item() == pytest.approx(loss.safety_weight.item() * 1.0, abs=1e-5)
+    actor.zero_grad()
+    out["loss_cost"].backward()
+    assert sum(p.grad.abs().sum() for p in actor.parameters() if p.grad is not None) > 0
+
+
+def test_mepol_has_no_cost_term():
+    _, _, loss, td = _setup(cost=False)
+    loss.prepare(td)
+    out = loss(td)
+    assert "loss_cost" not in out.keys() and out["safety_weight"].item() == 0.0
+
+
+def test_forward_needs_prepare_and_trajectory_batch():
+    _, _, loss, td = _setup()
+    with pytest.raises(KeyError, match="prepare"):
+        loss(td)
+    with pytest.raises(ValueError, match="n_traj, T"):
+        loss.prepare(td.reshape(-1))
+
+
+@pytest.mark.parametrize("threshold", [0.02, 0.2])
+def test_trust_region_backtracks_and_stops_at_threshold(threshold):
+    _, actor, loss, td = _setup(cost=False)
+    loss.prepare(td)
+    opt = torch.optim.Adam(actor.parameters(), lr=0.5)  # far too large: the first steps overshoot
+    before = [p.detach().clone() for p in actor.parameters()]
+    tr = KNNTrustRegion(loss, opt, kl_threshold=threshold, max_steps=30, max_backtracks=10)
+    info = tr.step(td)
+    assert info["backtracks"] >= 1
+    assert loss.kl(td).item() <= threshold  # the kept parameters respect the trust region
+    assert loss.kl(td).item() == pytest.approx(info["kl"], abs=1e-6)
+    assert opt.param_groups[0]["lr"] == 0.5  # restored for the next epoch
+    assert info["steps"] <= 30
+    if info["kept_steps"] == 0:
+        assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+
+
+def test_trust_region_without_backtracking_keeps_start_on_violation():
+    _, actor, loss, td = _setup(cost=False)
+    loss.prepare(td)
+    opt = torch.optim.SGD(actor.parameters(), lr=1e4)
+    before = [p.detach().clone() for p in actor.parameters()]
+    info = KNNTrustRegion(loss, opt, kl_threshold=1e-3, max_backtracks=0).step(td)
+    assert info == {**info, "kept_steps": 0, "backtracks": 1, "steps": 1}
+    assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+
+
+def test_trust_region_improves_entropy_within_threshold():
+    _, actor, loss, td = _setup(cost=False)
+    loss.prepare(td)
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-2)
+    info = KNNTrustRegion(loss, opt, kl_threshold=0.5).step(td)
+    assert info["kept_steps"] > 0 and info["entropy"] > info["entropy_start"]
+
+
+def test_gaussian_policy_file_roundtrip(tmp_path):
+    actor = build_gaussian_actor(2, 2, (8, 8), log_std_init=-1.0)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.1)
+    net = dict(observation_dim=2, action_dim=2, hidden_sizes=[8, 8], log_std_init=-1.0)
+    save_policy(tmp_path / "policy.pt", actor, "gaussian", net, observation_keys=["agent_pos"])
+    loaded, spec = load_policy(tmp_path)
+    assert spec["kind"] == "gaussian" and spec["observation_keys"] == ["agent_pos"]
+    td = TensorDict(observation=torch.randn(4, 2), batch_size=[4])
+    d1, d2 = actor.get_dist(td.clone()), loaded.get_dist(td.clone())
+    a = torch.randn(4, 2)
+    assert torch.allclose(d1.log_prob(a), d2.log_prob(a))
+    fresh = build_gaussian_actor(2, 2, (8, 8))
+    assert torch.equal(fresh.get_dist(td.clone()).mean, torch.zeros(4, 2))  # mean starts at 0
