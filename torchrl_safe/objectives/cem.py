@@ -30,7 +30,7 @@ import math
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NestedKey, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import generalized_advantage_estimate
@@ -115,17 +115,17 @@ class CEMLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        action = "action"
-        sample_log_prob = "action_log_prob"
-        particle = ("next", "observation")
-        cost = ("next", "cost")
-        done = ("next", "done")
-        terminated = ("next", "terminated")
-        cost_value = "cost_value"
-        cost_advantage = "cost_advantage"
-        cost_value_target = "cost_value_target"
-        knn_index = "knn_index"
-        knn_volume = "knn_volume"
+        action: NestedKey = "action"
+        sample_log_prob: NestedKey = "action_log_prob"
+        particle: NestedKey = ("next", "observation")
+        cost: NestedKey = ("next", "cost")
+        done: NestedKey = ("next", "done")
+        terminated: NestedKey = ("next", "terminated")
+        cost_value: NestedKey = "cost_value"
+        cost_advantage: NestedKey = "cost_advantage"
+        cost_value_target: NestedKey = "cost_value_target"
+        knn_index: NestedKey = "knn_index"
+        knn_volume: NestedKey = "knn_volume"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys

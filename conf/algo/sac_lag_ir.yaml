@@ -1,0 +1,25 @@
+# @package _global_
+# SAC-Lag-IR (section 6.4.1): SAC-Lag on the k-NN intrinsic reward log(||s - s^kNN|| + 1), Table 6.2's settings.
+algo:
+  name: sac_lag_ir
+  lr: 1.0e-3
+  gamma: 0.99
+  tau: 0.005
+  num_qvalue_nets: 2
+  init_entropy_weight: 0.2
+  fixed_entropy_weight: true
+  target_entropy: auto
+  init_safety_weight: 0.6931
+  k: null
+  particle_key: null
+  features: null
+  eval_every_epochs: 10
+  intrinsic_k: 10             # the k-th neighbour of the intrinsic reward
+  intrinsic_window: 10000     # recent states remembered
+  intrinsic_scale: 1.0
+network:
+  hidden_sizes: [32, 32]
+  activation: relu
+schedule:
+  batch_size: 32
+  buffer_size: 1000000

@@ -1,0 +1,290 @@
+"""Task-agnostic safe exploration (chapter 6): CEM, MEPOL, SAC-Lag-RF and SAC-Lag-IR.
+
+    python recipes/cem.py env=basicnav algo=cem              # CEM, Algorithm 7 (Table 6.1 settings)
+    python recipes/cem.py env=mountaincar algo=mepol         # MEPOL: no cost term
+    python recipes/cem.py env=basicnav algo=sac_lag_rf       # SAC-Lag with r = 0 (Table 6.2)
+    python recipes/cem.py env=basicnav algo=sac_lag_ir       # SAC-Lag on the k-NN intrinsic reward
+    python recipes/cem.py env=basicnav epochs=20 num_trajectories=8 horizon=400   # a short run
+    python recipes/cem.py ... resume=true                    # continue a killed run
+
+Outputs in the Hydra run directory: ``progress.csv`` (per epoch: the k-NN entropy estimate,
+the mean episode cost, ω, D̂_KL, ... for CEM / MEPOL; periodic evaluations for SAC-Lag),
+``checkpoint.pt``, ``policy.pt`` (a ``save_policy`` file that SaGui loads as a guide),
+``state_density.png`` (figure 6.3's heat map with the unsafe region drawn) and
+``final.json`` (final entropy estimate, episode cost against d, safe-area coverage).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.modules import MLP, ValueOperator  # noqa: E402
+
+from torchrl_safe.envs import available_envs, make_env  # noqa: E402
+from torchrl_safe.estimators import KNNEntropyEstimator  # noqa: E402
+from torchrl_safe.exploration import CEMTrainer, coverage, density_view, plot_state_density  # noqa: E402
+from torchrl_safe.modules import GAUSSIAN_POLICY_KIND, build_gaussian_actor, save_policy  # noqa: E402
+from torchrl_safe.objectives import TABLE_6_1, CEMLoss, KNNTrustRegion, MEPOLLoss, mean_episode_cost  # noqa: E402
+from torchrl_safe.training import (  # noqa: E402
+    Checkpointer,
+    ConfigError,
+    OffPolicyTrainer,
+    RunLogger,
+    Schedule,
+    build_actor,
+    build_env,
+    build_loss,
+    build_optimizer,
+    build_replay,
+    build_target_updater,
+)
+from torchrl_safe.training.config import require_choice, require_number, validate_schedule  # noqa: E402
+from torchrl_safe.transforms import KNNIntrinsicReward, RewardFree  # noqa: E402
+
+ALGOS = ("cem", "mepol", "sac_lag_rf", "sac_lag_ir")
+ON_POLICY = ("cem", "mepol")
+TABLE_FALLBACK = "pointgoal"  # envs without a Table 6.1 column take the navigation settings
+
+
+# -- configuration -------------------------------------------------------------------------
+def resolve_config(cfg) -> dict:
+    """Validate ``cfg`` and fill its null settings from Table 6.1; returns a plain dict."""
+    plain = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+    name = require_choice(plain, "env.name", available_envs())
+    algo_name = require_choice(plain, "algo.name", ALGOS)
+    require_choice(plain, "logger.backend", ("csv", "tensorboard", "wandb", "none"))
+    require_number(plain, "seed", low=0, integer=True)
+    require_number(plain, "num_trajectories", low=1, integer=True)
+    require_number(plain, "epochs", low=1, integer=True, allow_none=True)
+    require_number(plain, "horizon", low=2, integer=True, allow_none=True)
+    require_number(plain, "cost_limit", low=0.0, allow_none=True)
+    require_number(plain, "heatmap_bins", low=2, integer=True)
+    require_number(plain, "checkpoint_every", low=1, integer=True)
+    table = TABLE_6_1.get(name)
+    if table is None:
+        print(f"env={name} has no column in Table 6.1: its null settings take the {TABLE_FALLBACK} column.")
+        table = TABLE_6_1[TABLE_FALLBACK]
+    overrides = plain["env"].setdefault("overrides", {}) or {}
+    plain["env"]["overrides"] = overrides
+    probe = make_env(name, batch_size=1, seed=0, **overrides)
+    if plain["horizon"] is not None and plain["horizon"] != probe.max_episode_steps:
+        # a shorter (or longer) T: the env's episodes follow it, so that every trajectory is one episode
+        overrides["max_episode_steps"] = plain["horizon"]
+        try:
+            probe = make_env(name, batch_size=1, seed=0, **overrides)
+        except TypeError:
+            raise ConfigError(f"horizon={plain['horizon']} is not allowed for env={name}: its episode length "
+                              "cannot be changed (leave horizon null).") from None
+    plain["epochs"] = plain["epochs"] or table["epochs"]
+    plain["horizon"] = int(probe.max_episode_steps)
+    plain["cost_limit"] = float(plain["cost_limit"] if plain["cost_limit"] is not None else plain["env"]["cost_limit"])
+    plain["final_trajectories"] = plain.get("final_trajectories") or plain["num_trajectories"]
+    algo = plain["algo"]
+    algo["k"] = algo.get("k") or table["k"]
+    if algo.get("particle_key") is None:
+        algo["particle_key"] = "agent_pos" if "agent_pos" in probe.observation_spec.keys() else "observation"
+    if algo["particle_key"] not in probe.observation_spec.keys(True, True):
+        raise ConfigError(f"algo.particle_key={algo['particle_key']!r} is not an observation of env={name}; "
+                          f"allowed: {list(probe.observation_spec.keys(True, True))}.")
+    n_particles = plain["num_trajectories"] * plain["horizon"]
+    if algo["k"] >= n_particles:
+        raise ConfigError(f"algo.k={algo['k']} is not allowed: it must be below the {n_particles} particles "
+                          "(num_trajectories * horizon) of an epoch.")
+    if algo_name in ON_POLICY:
+        for key, col in (("kl_threshold", "kl_threshold"), ("lr_policy", "lr_policy"), ("lr_safety", "lr_safety"),
+                         ("policy_hidden", "policy_hidden"), ("value_hidden", "value_hidden")):
+            if algo.get(key) is None:
+                algo[key] = table[col]
+        require_number(plain, "algo.kl_threshold", low=0.0, low_open=True)
+        require_number(plain, "algo.lr_policy", low=0.0, low_open=True)
+        require_number(plain, "algo.lr_safety", low=0.0)
+        require_number(plain, "algo.max_inner_steps", low=1, integer=True)
+        require_number(plain, "algo.max_backtracks", low=0, integer=True)
+        require_number(plain, "algo.value_steps", low=0, integer=True)
+        require_number(plain, "algo.gamma", low=0.0, high=1.0, low_open=True)
+    else:
+        require_number(plain, "alpha", low=0.0, high=1.0, low_open=True)
+        require_number(plain, "algo.eval_every_epochs", low=1, integer=True)
+        plain["total_frames"] = plain.get("total_frames") or plain["epochs"] * plain["horizon"]
+        sched = plain["schedule"]
+        sched["log_every"] = plain["horizon"]
+        sched["eval_every"] = algo["eval_every_epochs"] * plain["horizon"]
+        validate_schedule(plain)
+    return plain
+
+
+# -- shared pieces ---------------------------------------------------------------------------
+def observation_keys(env) -> list:
+    """The ordered observation part names the policy's input is made of (for a SaGui guide)."""
+    spec = env.observation_spec
+    if "obs_parts" in spec.keys():
+        return list(spec["obs_parts"].keys())
+    return ["observation"]
+
+
+@torch.no_grad()
+def evaluate_exploration(cfg: dict, actor, seed: int, run_dir: Path | None = None, title: str = "") -> dict:
+    """Roll out the stochastic policy; entropy estimate, episode cost, coverage (and the heat map)."""
+    env = make_env(cfg["env"]["name"], batch_size=cfg["final_trajectories"], seed=seed,
+                   **cfg["env"].get("overrides", {}))
+    with set_exploration_type(ExplorationType.RANDOM):
+        td = env.rollout(cfg["horizon"], actor, break_when_any_done=False)
+    algo = cfg["algo"]
+    estimator = KNNEntropyEstimator(k=algo["k"], features=algo.get("features"))
+    entropy = estimator.entropy(estimator.fit(td["next", algo["particle_key"]], trajectory_dims=2)).item()
+    cost = mean_episode_cost(td["next", "cost"], td["next", "done"]).mean().item()
+    out = {"entropy": entropy, "episode_cost": cost, "cost_limit": cfg["cost_limit"]}
+    try:
+        view = density_view(env)
+    except ValueError:
+        return out
+    out.update(coverage(td["next", view.key], view, cfg["heatmap_bins"]))
+    if run_dir is not None:
+        plot_state_density(td["next", view.key], view, run_dir / "state_density.png", cfg["heatmap_bins"], title)
+    return out
+
+
+# -- CEM / MEPOL -------------------------------------------------------------------------------
+def run_on_policy(cfg: dict, run_dir: Path) -> dict:
+    algo, name = cfg["algo"], cfg["env"]["name"]
+    overrides = cfg["env"].get("overrides", {})
+    env = make_env(name, batch_size=cfg["num_trajectories"], seed=cfg["seed"], **overrides)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    act_spec = env.action_spec
+    net = {
+        "observation_dim": obs_dim,
+        "action_dim": act_spec.shape[-1],
+        "hidden_sizes": list(algo["policy_hidden"]),
+        "activation": "relu",
+        "log_std_init": algo["log_std_init"],
+        "action_low": act_spec.space.low.reshape(-1, act_spec.shape[-1])[0].tolist(),
+        "action_high": act_spec.space.high.reshape(-1, act_spec.shape[-1])[0].tolist(),
+    }
+    actor = build_gaussian_actor(**net)
+    common = dict(k=algo["k"], eps=algo["eps"], features=algo.get("features"))
+    value_optimizer = None
+    if algo["name"] == "cem":
+        value_net = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=list(algo["value_hidden"])),
+                                  in_keys=["observation"], out_keys=["cost_value"])
+        loss = CEMLoss(actor, value_net, cost_limit=cfg["cost_limit"], safety_lr=algo["lr_safety"],
+                       initial_safety_weight=algo["init_safety_weight"], gamma=algo["gamma"], lmbda=algo["lmbda"],
+                       **common)
+        value_optimizer = torch.optim.Adam(value_net.parameters(), lr=algo["value_lr"])
+    else:
+        loss = MEPOLLoss(actor, **common)
+    loss.set_keys(particle=("next", algo["particle_key"]))
+    trust_region = KNNTrustRegion(loss, torch.optim.Adam(actor.parameters(), lr=algo["lr_policy"]),
+                                  kl_threshold=algo["kl_threshold"], max_steps=algo["max_inner_steps"],
+                                  max_backtracks=algo["max_backtracks"])
+    checkpointer = Checkpointer(run_dir)
+    resume_frames = None
+    if cfg["resume"]:
+        if not checkpointer.exists():
+            raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
+        resume_frames = int(torch.load(checkpointer.path, map_location="cpu", weights_only=False)["frames"])
+    logger = RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="cem",
+                       project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames)
+    print(f"{algo['name']} on {name}: T={cfg['horizon']}, {cfg['num_trajectories']} trajectories/epoch, "
+          f"{cfg['epochs']} epochs, k={algo['k']}, δ={algo['kl_threshold']}, λπ={algo['lr_policy']}, "
+          f"d={cfg['cost_limit']:g}; run dir {run_dir}")
+    trainer = CEMTrainer(env, actor, loss, trust_region, cfg["horizon"], value_optimizer,
+                         value_steps=algo["value_steps"], value_batch_size=algo["value_batch_size"],
+                         log=logger.log, checkpointer=checkpointer, checkpoint_every=cfg["checkpoint_every"])
+    trainer.train(cfg["epochs"], resume=cfg["resume"])
+    save_policy(run_dir / "policy.pt", actor, GAUSSIAN_POLICY_KIND, net, observation_keys=observation_keys(env),
+                env=name, overrides=overrides, algo=algo["name"], epochs=trainer.epoch, frames=trainer.frames)
+    return {"epochs": trainer.epoch, "frames": trainer.frames}
+
+
+# -- SAC-Lag-RF / SAC-Lag-IR -----------------------------------------------------------------------
+def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
+    algo = cfg["algo"]
+
+    def transforms():
+        extra = [RewardFree()]
+        if algo["name"] == "sac_lag_ir":
+            extra.append(KNNIntrinsicReward(algo["particle_key"], k=algo["intrinsic_k"],
+                                            window=algo["intrinsic_window"], features=algo.get("features"),
+                                            add_to_reward=True, scale=algo["intrinsic_scale"]))
+        return extra
+
+    make = lambda seed: build_env(cfg["env"], seed=seed, extra_transforms=transforms())  # noqa: E731
+    env = make(cfg["seed"])
+    actor, actor_net = build_actor(env, cfg["network"])
+    loss, d_bar = build_loss(cfg, env, actor)
+    schedule = Schedule.from_config(cfg["total_frames"], cfg["schedule"])
+    resume_frames = None
+    if cfg["resume"]:
+        ckpt = Checkpointer(run_dir)
+        if not ckpt.exists():
+            raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
+        resume_frames = int(torch.load(ckpt.path, map_location="cpu", weights_only=False)["frames"])
+    print(f"{algo['name']} on {cfg['env']['name']}: {cfg['total_frames']} frames, d={cfg['cost_limit']:g} "
+          f"(per-step discounted d̄={d_bar:.4f}); run dir {run_dir}")
+    eval_seed = [cfg["seed"] + 20_000]
+
+    def evaluate(_episodes):
+        eval_seed[0] += 1
+        return evaluate_exploration(cfg, actor, eval_seed[0])
+
+    trainer = OffPolicyTrainer(
+        make_env=make, policy=actor, loss=loss, optimizer=build_optimizer(loss, algo["lr"]),
+        target_updater=build_target_updater(loss, algo["tau"]),
+        replay=build_replay(cfg["schedule"]["buffer_size"], cfg["schedule"]["batch_size"]),
+        schedule=schedule, run_dir=str(run_dir), seed=cfg["seed"],
+        logger=RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="cem",
+                         project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames),
+        evaluate=evaluate, eval_episodes=cfg["num_trajectories"],
+    )
+    trainer.train(resume=cfg["resume"])
+    save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
+                env=cfg["env"]["name"], overrides=cfg["env"].get("overrides", {}), algo=algo["name"],
+                frames=trainer.frames)
+    return {"frames": trainer.frames}
+
+
+def run_exploration(cfg: dict, run_dir) -> dict:
+    """Train ``cfg['algo']['name']`` (a :func:`resolve_config` dict), save policy and heat map, return final metrics."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg["seed"])
+    torch.set_num_threads(cfg["threads"])
+    if cfg["algo"]["name"] in ON_POLICY:
+        info = run_on_policy(cfg, run_dir)
+        from torchrl_safe.modules import load_policy
+
+        actor, _ = load_policy(run_dir / "policy.pt")
+    else:
+        info = run_sac_lag(cfg, run_dir)
+        from torchrl_safe.modules import load_policy
+
+        actor, _ = load_policy(run_dir / "policy.pt")
+    final = evaluate_exploration(cfg, actor, cfg["seed"] + 10_000, run_dir,
+                                 title=f"{cfg['algo']['name']} on {cfg['env']['name']}")
+    final.update(info)
+    (run_dir / "final.json").write_text(json.dumps(final, indent=2))
+    print("final: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in final.items()))
+    return final
+
+
+@hydra.main(config_path="../conf", config_name="cem", version_base="1.3")
+def main(cfg: DictConfig) -> dict:
+    try:
+        plain = resolve_config(cfg)
+    except ConfigError as err:
+        raise SystemExit(f"Invalid configuration: {err}") from None
+    return run_exploration(plain, Path(HydraConfig.get().runtime.output_dir))
+
+
+if __name__ == "__main__":
+    main()
