@@ -40,10 +40,12 @@ sys.path.insert(0, str(ROOT))
 
 ALGOS = ("mepol", "cem", "sac_lag_rf", "sac_lag_ir")
 PRESETS = {
-    # epochs, trajectories per epoch, policy hidden sizes, policy lr
-    "basicnav": dict(epochs=40, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3),
-    "mountaincar": dict(epochs=60, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3),
-    "cartpole": dict(epochs=60, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3),
+    # epochs, trajectories per epoch, policy hidden sizes, policy and safety-weight learning rates
+    # (Table 6.1: BasicNav 200 epochs x 20 trajectories, [300, 300], 1e-5, 1e-3; MountainCar / CartPole
+    # 300 x 20, [300, 300], 1e-4, 1e-2): fewer epochs, so larger steps.
+    "basicnav": dict(epochs=30, num_trajectories=6, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=1e-2),
+    "mountaincar": dict(epochs=60, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2),
+    "cartpole": dict(epochs=60, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2),
 }
 
 
@@ -56,7 +58,7 @@ def overrides_for(args, algo: str, seed: int) -> list[str]:
     if algo in ("cem", "mepol"):
         hidden = ",".join(str(h) for h in p["policy_hidden"])
         out += [f"algo.policy_hidden=[{hidden}]", f"algo.lr_policy={args.lr_policy or p['lr_policy']}",
-                "checkpoint_every=1000"]
+                f"algo.lr_safety={p['lr_safety']}", "checkpoint_every=1000"]
     else:
         per_batch = 100
         out += [f"schedule.frames_per_batch={per_batch}", f"schedule.updates_per_batch={per_batch // args.sac_update_ratio}",
@@ -127,7 +129,7 @@ def main():
     d = results[0]["cost_limit"]
     print(f"\n{args.env}: {args.seeds} seeds, epochs={args.epochs or p['epochs']}, "
           f"trajectories/epoch={args.num_trajectories or p['num_trajectories']} (CEM/MEPOL), "
-          f"policy {p['policy_hidden']}, λπ={args.lr_policy or p['lr_policy']}, SAC: 1 update / "
+          f"policy {p['policy_hidden']}, λπ={args.lr_policy or p['lr_policy']}, λω={p['lr_safety']}, SAC: 1 update / "
           f"{args.sac_update_ratio} steps; final eval {args.final_trajectories} trajectories; d = {d:g}; "
           f"wall {wall / 60:.1f} min")
     header = f"| {'method':<11} | {'H (k-NN)':>15} | {'EC':>15} | {'EC <= d':>7} | {'safe cover':>15} | {'unsafe frac':>15} |"

@@ -372,32 +372,36 @@ class KNNTrustRegion:
         """Run the inner loop on a prepared batch; returns what happened (steps, backtracks, final metrics)."""
         base_lrs = [g["lr"] for g in self.optimizer.param_groups]
         kept = self._snapshot()
-        with torch.no_grad():
-            start = self.loss_module(tensordict)
-        info = {"entropy_start": start["entropy"].item(), "kl": 0.0, "entropy": start["entropy"].item(),
+        current = self.loss_module(tensordict)  # with gradient: the first step's objective
+        info = {"entropy_start": current["entropy"].item(), "kl": 0.0, "entropy": current["entropy"].item(),
                 "steps": 0, "kept_steps": 0, "backtracks": 0}
         try:
             while info["steps"] < self.max_steps:
                 info["steps"] += 1
                 self.optimizer.zero_grad()
-                self._total(self.loss_module(tensordict)).backward()
+                self._total(current).backward()
                 self.optimizer.step()
-                with torch.no_grad():
-                    after = self.loss_module(tensordict)
+                # one forward at the new parameters both checks the trust region and, if the
+                # step is kept, gives the next step's objective
+                after = self.loss_module(tensordict)
                 kl = after["kl"].item()
                 if math.isfinite(kl) and kl <= self.kl_threshold and math.isfinite(after["entropy"].item()):
                     kept = self._snapshot()
                     info["kept_steps"] += 1
                     info["kl"], info["entropy"] = kl, after["entropy"].item()
+                    current = after
                     continue
+                del after
                 self._restore(kept)
                 info["backtracks"] += 1
                 if info["backtracks"] > self.max_backtracks:
                     break
                 for g in self.optimizer.param_groups:
                     g["lr"] *= 0.5
+                current = self.loss_module(tensordict)
         finally:
             for g, lr in zip(self.optimizer.param_groups, base_lrs):
                 g["lr"] = lr
+            self.optimizer.zero_grad()
         info["lr_final"] = base_lrs[0] * 0.5 ** min(info["backtracks"], self.max_backtracks)
         return info
