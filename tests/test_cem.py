@@ -9,6 +9,8 @@ from torchrl_safe.estimators import knn_entropy, knn_graph
 from torchrl_safe.modules import build_gaussian_actor, load_policy, save_policy
 from torchrl_safe.objectives import CEMLoss, KNNTrustRegion, MEPOLLoss, mean_episode_cost
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores
+
 
 def _setup(n=6, T=40, cost=True, seed=0):
     torch.manual_seed(seed)

@@ -18,6 +18,8 @@ from torchrl_safe.exploration import coverage, density_view  # noqa: E402
 from torchrl_safe.modules import load_policy  # noqa: E402
 from torchrl_safe.training import ConfigError  # noqa: E402
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores
+
 
 def _cfg(*overrides):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
@@ -30,6 +32,9 @@ def test_table_6_1_defaults_fill_nulls():
     assert cfg["horizon"] == 1200 and cfg["cost_limit"] == 10.0 and cfg["algo"]["particle_key"] == "agent_pos"
     cfg = _cfg("env=mountaincar", "algo=mepol")
     assert (cfg["epochs"], cfg["algo"]["k"], cfg["algo"]["kl_threshold"], cfg["horizon"]) == (300, 4, 0.5, 400)
+    cfg = _cfg("env=basicnav", "algo=sac_lag_rf")  # Table 6.2 overrides the shared network / schedule groups
+    assert cfg["network"]["hidden_sizes"] == [32, 32] and cfg["schedule"]["batch_size"] == 32
+    assert cfg["algo"]["init_entropy_weight"] == 0.2 and cfg["total_frames"] == 200 * 1200
     with pytest.raises(ConfigError, match="algo.kl_threshold"):
         _cfg("algo.kl_threshold=-1")
 

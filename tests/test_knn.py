@@ -12,6 +12,8 @@ from torchrl_safe.estimators import (
 )
 from torchrl_safe.estimators.knn import segment_cumsum
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores
+
 
 def tolerance(n: int, k: int, p: int) -> float:
     """Bias (boundary / curvature, ~ (k/N)^(1/p)) plus a few standard errors (~ 1/sqrt(N))."""

@@ -9,6 +9,8 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_safe.envs import make_env
 from torchrl_safe.transforms import EpisodeCost, KNNIntrinsicReward, RewardFree
 
+torch.set_num_threads(1)  # the CI machine has 2 shared cores
+
 
 @pytest.mark.parametrize("batch", [1, 3])
 def test_specs_with_transforms(batch):
