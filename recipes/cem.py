@@ -154,6 +154,15 @@ def evaluate_exploration(cfg: dict, actor, seed: int, run_dir: Path | None = Non
     return out
 
 
+def squash_actions(cfg: dict, env) -> bool:
+    """``algo.squash_actions``; null: squash on the navigation suite (guide candidates for SaGui, whose
+    switch scores guide actions as tanh-Gaussian), not on chapter 6's BasicNav / MountainCar / CartPole."""
+    value = cfg["algo"].get("squash_actions")
+    if value is None:
+        return "obs_parts" in env.observation_spec.keys()
+    return bool(value)
+
+
 # -- CEM / MEPOL -------------------------------------------------------------------------------
 def run_on_policy(cfg: dict, run_dir: Path) -> dict:
     algo, name = cfg["algo"], cfg["env"]["name"]
@@ -169,6 +178,7 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
         "log_std_init": algo["log_std_init"],
         "action_low": act_spec.space.low.reshape(-1, act_spec.shape[-1])[0].tolist(),
         "action_high": act_spec.space.high.reshape(-1, act_spec.shape[-1])[0].tolist(),
+        "squash": squash_actions(cfg, env),
     }
     actor = build_gaussian_actor(**net)
     common = dict(k=algo["k"], eps=algo["eps"], features=algo.get("features"))

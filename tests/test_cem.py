@@ -139,3 +139,19 @@ def test_gaussian_policy_file_roundtrip(tmp_path):
     assert torch.allclose(d1.log_prob(a), d2.log_prob(a))
     fresh = build_gaussian_actor(2, 2, (8, 8))
     assert torch.equal(fresh.get_dist(td.clone()).mean, torch.zeros(4, 2))  # mean starts at 0
+
+
+def test_squashed_actor_on_policy_and_file():
+    torch.manual_seed(0)
+    env = make_env("basicnav", batch_size=4, seed=0, max_episode_steps=30)
+    actor = build_gaussian_actor(2, 2, (16,), action_low=[-1, -1], action_high=[1, 1], squash=True)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        td = env.rollout(30, actor, break_when_any_done=False)
+    assert td["action"].abs().max() <= 1.0
+    loss = MEPOLLoss(actor, k=3)
+    loss.prepare(td)
+    assert loss(td)["kl"].item() == pytest.approx(0.0, abs=1e-6)
+    dist = actor.get_dist(td[:, 0])
+    assert hasattr(dist, "low") and hasattr(dist, "high")  # what SaGui's switch reads from a guide
+    with pytest.raises(ValueError, match="squash"):
+        build_gaussian_actor(2, 2, (4,), squash=True)

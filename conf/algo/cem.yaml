@@ -16,6 +16,8 @@ algo:
   max_inner_steps: 30
   max_backtracks: 10
   log_std_init: -0.5
+  squash_actions: null    # tanh-squash the Gaussian into the action bounds; null: yes on the navigation
+                          # suite (SaGui guides), no on basicnav / mountaincar / cartpole (env clips)
   init_safety_weight: 0.0
   value_lr: 1.0e-3
   value_steps: 50         # cost-critic minibatch steps per epoch

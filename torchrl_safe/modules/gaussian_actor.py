@@ -9,6 +9,12 @@ mean is exactly 0 ("mean pre-trained to output 0" in MEPOL). Actions are not squ
 the envs clip them to their bounds, and the log-probabilities are those of the unclipped
 Gaussian sample, which is what the importance weights of the k-NN estimators need.
 
+With ``squash=True`` the sample is squashed instead, :math:`a = \mathrm{low} + (\mathrm{high} -
+\mathrm{low}) (\tanh(u) + 1) / 2` with :math:`u \sim \mathcal N(\mu_\theta(s), e^{2\sigma})` (torchrl's
+``TanhNormal``, the distribution SaGui's guide/student switch scores guide actions with). The
+tanh Jacobian is the same for two policies evaluated at one action, so importance ratios are
+unaffected by the squashing.
+
 Registered as policy kind ``"gaussian"`` in :mod:`torchrl_safe.modules.policy_io`, so
 ``load_policy`` rebuilds saved CEM / MEPOL policies (e.g. as SaGui guides).
 """
@@ -20,7 +26,7 @@ from typing import Sequence
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor
+from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, TanhNormal
 
 from torchrl_safe.modules.networks import activation_class
 
@@ -53,6 +59,7 @@ def build_gaussian_actor(
     action_key="action",
     action_low=None,
     action_high=None,
+    squash: bool = False,
 ) -> ProbabilisticActor:
     """Build the state-independent-std Gaussian actor (module docstring).
 
@@ -63,8 +70,9 @@ def build_gaussian_actor(
         log_std_init: the initial log-std (-0.5).
         zero_init_mean: start the last layer at zero so the initial mean is 0.
         in_key, action_key: the entries read and written.
-        action_low, action_high: the env's action bounds, kept for reference only (the env
-            clips; the distribution is not truncated).
+        action_low, action_high: the env's action bounds (used by ``squash``; otherwise kept
+            for reference: the env clips unsquashed actions).
+        squash: tanh-squash the Gaussian sample into the bounds (``TanhNormal``).
 
     The actor writes ``loc``, ``scale``, ``action_key`` and ``"action_log_prob"``.
     """
@@ -87,12 +95,22 @@ def build_gaussian_actor(
         in_keys=[in_key],
         out_keys=["loc", "scale"],
     )
+    if squash:
+        if action_low is None or action_high is None:
+            raise ValueError("squash=True needs action_low and action_high (the bounds to squash into).")
+        dist_class, dist_kwargs = TanhNormal, {
+            "low": torch.as_tensor(action_low, dtype=torch.float32),
+            "high": torch.as_tensor(action_high, dtype=torch.float32),
+            "tanh_loc": False,
+        }
+    else:
+        dist_class, dist_kwargs = IndependentNormal, {"tanh_loc": False}
     actor = ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
         out_keys=[action_key],
-        distribution_class=IndependentNormal,
-        distribution_kwargs={"tanh_loc": False},
+        distribution_class=dist_class,
+        distribution_kwargs=dist_kwargs,
         return_log_prob=True,
         log_prob_key="action_log_prob",
     )

@@ -106,8 +106,8 @@ class CEMLoss(LossModule):
         lmbda: the GAE :math:`\lambda` of the cost advantages (0.95).
         normalize_advantage: standardise :math:`A^c` over the batch before use (False).
 
-    Keys (``set_keys``): ``action``, ``sample_log_prob`` (the behaviour log-prob written by the
-    actor during collection), ``particle`` (the next-state entry the estimators see,
+    Keys (``set_keys``): ``action``, ``sample_log_prob`` (the behaviour log-prob, which
+    :meth:`prepare` writes with the collecting actor), ``particle`` (the next-state entry the estimators see,
     ``("next", "observation")``), ``cost``, ``done``, ``terminated``, ``cost_value``,
     ``cost_advantage``, ``cost_value_target`` and the k-NN entries ``knn_index`` and
     ``knn_volume`` that :meth:`prepare` writes.
@@ -203,16 +203,15 @@ class CEMLoss(LossModule):
 
     @torch.no_grad()
     def prepare(self, td: TensorDictBase) -> TensorDictBase:
-        """Freeze behaviour log-probs, build the k-NN graph and compute cost advantages, in ``td``.
+        """Freeze behaviour log-probs (of the current actor), build the k-NN graph and compute cost advantages, in ``td``.
 
         Call once per epoch, after collection and before the trust-region steps (and after
         :meth:`fit_cost_value` if the cost critic is trained on this batch).
         """
         self._check_batch(td)
-        if self.tensor_keys.sample_log_prob not in td.keys(True):
-            td.set(self.tensor_keys.sample_log_prob, self._log_prob(td))
-        else:
-            td.set(self.tensor_keys.sample_log_prob, td.get(self.tensor_keys.sample_log_prob).reshape(td.batch_size))
+        # recomputed (not the collector's value) so that on-policy ratios are exactly 1, also
+        # for squashed actions whose log-prob is evaluated through atanh
+        td.set(self.tensor_keys.sample_log_prob, self._log_prob(td))
         g = self.estimator.fit(td.get(self.tensor_keys.particle), trajectory_dims=2)
         n_traj, T = td.batch_size
         td.set(self.tensor_keys.knn_index, g.indices.view(n_traj, T, -1))
