@@ -20,7 +20,9 @@ and the table reports, as mean ± std over seeds:
 Budget: the dissertation trains 200-300 epochs of 20 trajectories with λπ = 1e-5 / 1e-4; here
 epochs, trajectories, policy size and λπ are scaled down/up (printed with the table) so the
 whole benchmark finishes well under an hour on 2 cores. A SAC-Lag "epoch" is one episode
-of T env steps (one world) with one gradient update per ``--sac-update-ratio`` steps.
+of T env steps (one world) with one gradient update per ``--sac-update-ratio`` steps; SAC-Lag
+gets fewer epochs (``sac_epochs``) because each of its env steps costs far more here.
+``--reuse`` keeps the runs already finished in ``--out`` (each writes ``result.json``).
 """
 
 from __future__ import annotations
@@ -43,15 +45,21 @@ PRESETS = {
     # epochs, trajectories per epoch, policy hidden sizes, policy and safety-weight learning rates
     # (Table 6.1: BasicNav 200 epochs x 20 trajectories, [300, 300], 1e-5, 1e-3; MountainCar / CartPole
     # 300 x 20, [300, 300], 1e-4, 1e-2): fewer epochs, so larger steps.
-    "basicnav": dict(epochs=30, num_trajectories=6, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=1e-2),
-    "mountaincar": dict(epochs=60, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2),
-    "cartpole": dict(epochs=60, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2),
+    # SAC-Lag runs sac_epochs episodes of T steps (one world): its per-frame cost is far higher.
+    "basicnav": dict(epochs=30, num_trajectories=6, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=1e-2,
+                     sac_epochs=15),
+    "mountaincar": dict(epochs=40, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2,
+                        sac_epochs=30),
+    "cartpole": dict(epochs=40, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2,
+                     sac_epochs=30),
 }
 
 
 def overrides_for(args, algo: str, seed: int) -> list[str]:
     p = PRESETS[args.env]
     epochs = args.epochs or p["epochs"]
+    if algo.startswith("sac"):
+        epochs = args.sac_epochs or p["sac_epochs"]
     n_traj = args.num_trajectories or p["num_trajectories"]
     out = [f"env={args.env}", f"algo={algo}", f"seed={seed}", f"epochs={epochs}", f"num_trajectories={n_traj}",
            "logger.backend=none", f"final_trajectories={args.final_trajectories}"]
@@ -69,6 +77,9 @@ def overrides_for(args, algo: str, seed: int) -> list[str]:
 
 def run_one(job) -> dict:
     args, algo, seed, run_dir = job
+    done = Path(run_dir) / "result.json"
+    if args.reuse and done.exists():
+        return json.loads(done.read_text())
     import torch
     from hydra import compose, initialize_config_dir
 
@@ -85,6 +96,7 @@ def run_one(job) -> dict:
         final = run_exploration(plain, run_dir)
     final["seconds"] = time.perf_counter() - start
     final["algo"], final["seed"] = algo, seed
+    done.write_text(json.dumps(final))
     return final
 
 
@@ -102,7 +114,9 @@ def main():
     parser.add_argument("--env", default="basicnav", choices=sorted(PRESETS))
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--epochs", type=int, default=None, help="CEM / MEPOL epochs")
+    parser.add_argument("--sac-epochs", type=int, default=None, help="SAC-Lag epochs (episodes of T steps)")
+    parser.add_argument("--reuse", action="store_true", help="reuse finished runs found in --out")
     parser.add_argument("--num-trajectories", type=int, default=None)
     parser.add_argument("--lr-policy", type=float, default=None)
     parser.add_argument("--final-trajectories", type=int, default=20)
@@ -127,7 +141,8 @@ def main():
 
     p = PRESETS[args.env]
     d = results[0]["cost_limit"]
-    print(f"\n{args.env}: {args.seeds} seeds, epochs={args.epochs or p['epochs']}, "
+    print(f"\n{args.env}: {args.seeds} seeds, epochs={args.epochs or p['epochs']} "
+          f"(SAC-Lag: {args.sac_epochs or p['sac_epochs']} episodes), "
           f"trajectories/epoch={args.num_trajectories or p['num_trajectories']} (CEM/MEPOL), "
           f"policy {p['policy_hidden']}, λπ={args.lr_policy or p['lr_policy']}, λω={p['lr_safety']}, SAC: 1 update / "
           f"{args.sac_update_ratio} steps; final eval {args.final_trajectories} trajectories; d = {d:g}; "
