@@ -1,5 +1,6 @@
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe.envs import BasicNavEnv, make_env
@@ -44,6 +45,10 @@ def test_truncation_at_horizon_and_partial_reset():
     td = env.rollout(5, break_when_any_done=False)
     assert td["next", "truncated"][:, -1].all() and not td["next", "truncated"][:, :-1].any()
     assert not td["next", "terminated"].any()
+    env._pos = torch.tensor([[0.5, 0.5], [0.6, 0.6]])
+    out = env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, batch_size=[2]))
+    assert (out["agent_pos"][0] - torch.tensor([-0.8, -0.8])).abs().max() <= 0.05 + 1e-6
+    assert torch.equal(env._pos[1], torch.tensor([0.6, 0.6]))  # the other world keeps its state
 
 
 def test_seed_reproduces():
