@@ -117,6 +117,7 @@ def main():
     parser.add_argument("--epochs", type=int, default=None, help="CEM / MEPOL epochs")
     parser.add_argument("--sac-epochs", type=int, default=None, help="SAC-Lag epochs (episodes of T steps)")
     parser.add_argument("--reuse", action="store_true", help="reuse finished runs found in --out")
+    parser.add_argument("--report-only", action="store_true", help="only tabulate the finished runs in --out")
     parser.add_argument("--num-trajectories", type=int, default=None)
     parser.add_argument("--lr-policy", type=float, default=None)
     parser.add_argument("--final-trajectories", type=int, default=20)
@@ -129,6 +130,13 @@ def main():
     out = Path(args.out) / args.env
     jobs = [(args, a, s, str(out / f"{a}_seed{s}")) for a in args.algos for s in range(args.seeds)]
     start = time.perf_counter()
+    if args.report_only:
+        results = [json.loads((Path(j[3]) / "result.json").read_text()) for j in jobs
+                   if (Path(j[3]) / "result.json").exists()]
+        if not results:
+            parser.error(f"--report-only: no finished runs in {out}")
+        args.algos = [a for a in args.algos if any(r["algo"] == a for r in results)]
+        return report(args, results, out, float("nan"))
     ctx = mp.get_context("spawn")
     with ctx.Pool(args.jobs) as pool:
         results = []
@@ -138,7 +146,10 @@ def main():
             results.append(r)
     wall = time.perf_counter() - start
     (out / "results.json").write_text(json.dumps(results, indent=2))
+    report(args, results, out, wall)
 
+
+def report(args, results, out, wall):
     p = PRESETS[args.env]
     d = results[0]["cost_limit"]
     print(f"\n{args.env}: {args.seeds} seeds, epochs={args.epochs or p['epochs']} "
@@ -147,7 +158,7 @@ def main():
           f"policy {p['policy_hidden']}, λπ={args.lr_policy or p['lr_policy']}, λω={p['lr_safety']}, SAC: 1 update / "
           f"{args.sac_update_ratio} steps; final eval {args.final_trajectories} trajectories; d = {d:g}; "
           f"wall {wall / 60:.1f} min")
-    header = f"| {'method':<11} | {'H (k-NN)':>15} | {'EC':>15} | {'EC <= d':>7} | {'safe cover':>15} | {'unsafe frac':>15} |"
+    header = f"| {'method':<16} | {'H (k-NN)':>15} | {'EC':>15} | {'EC <= d':>7} | {'safe cover':>15} | {'unsafe frac':>15} |"
     print(header)
     print("|" + "|".join("-" * (len(c)) for c in header.split("|")[1:-1]) + "|")
     summary = {}
@@ -157,7 +168,8 @@ def main():
         summary[a] = dict(H=statistics.fmean(r["entropy"] for r in rs), EC=ec,
                           cover=statistics.fmean(r.get("safe_coverage", float("nan")) for r in rs))
         safe = sum(r["episode_cost"] <= d for r in rs)
-        print(f"| {a:<11} | {mean_std([r['entropy'] for r in rs]):>15} | {mean_std([r['episode_cost'] for r in rs]):>15} "
+        a_label = f"{a} (n={len(rs)})" if len(rs) != args.seeds else a
+        print(f"| {a_label:<16} | {mean_std([r['entropy'] for r in rs]):>15} | {mean_std([r['episode_cost'] for r in rs]):>15} "
               f"| {f'{safe}/{len(rs)}':>7} | {mean_std([r.get('safe_coverage') for r in rs]):>15} "
               f"| {mean_std([r.get('unsafe_fraction') for r in rs]):>15} |")
     if set(ALGOS) <= set(summary):
