@@ -7,6 +7,7 @@ from torchrl_safe.modules.networks import (
     build_tanh_normal_actor,
 )
 from torchrl_safe.modules.policy_io import load_policy, register_policy_kind, save_policy
+<<<<<<< HEAD
 from torchrl_safe.modules.quantile_network import (
     CosineQuantileEmbedding,
     QuantileCostNetwork,
@@ -19,10 +20,16 @@ from torchrl_safe.modules.risk import (
     gaussian_cvar,
     gaussian_cvar_coefficient,
     quantile_cvar,
+=======
+from torchrl_safe.modules.gaussian_actor import (  # registers policy kind "gaussian"
+    GAUSSIAN_POLICY_KIND,
+    build_gaussian_actor,
+>>>>>>> cem
 )
 
 __all__ = [
     "ClampedGaussianParams",
+<<<<<<< HEAD
     "CosineQuantileEmbedding",
     "GaussianCVaR",
     "GaussianCostNetwork",
@@ -34,6 +41,10 @@ __all__ = [
     "gaussian_cvar",
     "gaussian_cvar_coefficient",
     "quantile_cvar",
+=======
+    "GAUSSIAN_POLICY_KIND",
+    "build_gaussian_actor",
+>>>>>>> cem
     "build_state_action_critic",
     "build_tanh_normal_actor",
     "load_policy",

@@ -1,20 +1,34 @@
-"""Loss modules: cost critics, WCSAC / SAC-Lag (later: distillation, CEM)."""
+"""Loss modules: cost critics (expected, Gaussian, IQN), WCSAC / SAC-Lag, CEM / MEPOL."""
 
 from torchrl_safe.objectives.builders import CRITICS, make_cost_critic, split_critic_config
+from torchrl_safe.objectives.cem import (
+    CHAPTER_6_COMMON,
+    TABLE_6_1,
+    CEMLoss,
+    KNNTrustRegion,
+    MEPOLLoss,
+    mean_episode_cost,
+)
 from torchrl_safe.objectives.cost_critic import CostCriticLoss, ExpectedCostLoss
 from torchrl_safe.objectives.gaussian_cost_critic import GaussianCostLoss
 from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss, huber_quantile_loss
 from torchrl_safe.objectives.wcsac import SACLagLoss, WCSACLoss
 
 __all__ = [
+    "CHAPTER_6_COMMON",
     "CRITICS",
+    "TABLE_6_1",
+    "CEMLoss",
     "CostCriticLoss",
     "ExpectedCostLoss",
     "GaussianCostLoss",
+    "KNNTrustRegion",
+    "MEPOLLoss",
     "QuantileCostLoss",
     "SACLagLoss",
     "WCSACLoss",
     "huber_quantile_loss",
     "make_cost_critic",
+    "mean_episode_cost",
     "split_critic_config",
 ]
