@@ -1,13 +1,16 @@
 """Networks, policy files and risk measures."""
 
 from torchrl_safe.modules.cost_networks import GaussianCostNetwork, build_gaussian_cost_critic
+from torchrl_safe.modules.gaussian_actor import (  # registers policy kind "gaussian"
+    GAUSSIAN_POLICY_KIND,
+    build_gaussian_actor,
+)
 from torchrl_safe.modules.networks import (
     ClampedGaussianParams,
     build_state_action_critic,
     build_tanh_normal_actor,
 )
 from torchrl_safe.modules.policy_io import load_policy, register_policy_kind, save_policy
-<<<<<<< HEAD
 from torchrl_safe.modules.quantile_network import (
     CosineQuantileEmbedding,
     QuantileCostNetwork,
@@ -20,34 +23,26 @@ from torchrl_safe.modules.risk import (
     gaussian_cvar,
     gaussian_cvar_coefficient,
     quantile_cvar,
-=======
-from torchrl_safe.modules.gaussian_actor import (  # registers policy kind "gaussian"
-    GAUSSIAN_POLICY_KIND,
-    build_gaussian_actor,
->>>>>>> cem
 )
 
 __all__ = [
+    "GAUSSIAN_POLICY_KIND",
     "ClampedGaussianParams",
-<<<<<<< HEAD
     "CosineQuantileEmbedding",
     "GaussianCVaR",
     "GaussianCostNetwork",
     "QuantileCVaR",
     "QuantileCostNetwork",
+    "build_gaussian_actor",
     "build_gaussian_cost_critic",
     "build_quantile_cost_critic",
+    "build_state_action_critic",
+    "build_tanh_normal_actor",
     "cvar_fractions",
     "gaussian_cvar",
     "gaussian_cvar_coefficient",
-    "quantile_cvar",
-=======
-    "GAUSSIAN_POLICY_KIND",
-    "build_gaussian_actor",
->>>>>>> cem
-    "build_state_action_critic",
-    "build_tanh_normal_actor",
     "load_policy",
+    "quantile_cvar",
     "register_policy_kind",
     "save_policy",
 ]
