@@ -1,4 +1,4 @@
-"""Loss modules: cost critics (expected, Gaussian, IQN), WCSAC / SAC-Lag, CEM / MEPOL."""
+"""Loss modules: cost critics (expected, Gaussian, IQN), WCSAC / SAC-Lag, KL-to-guide distillation, CEM / MEPOL."""
 
 from torchrl_safe.objectives.builders import CRITICS, make_cost_critic, split_critic_config
 from torchrl_safe.objectives.cem import (
@@ -10,6 +10,7 @@ from torchrl_safe.objectives.cem import (
     mean_episode_cost,
 )
 from torchrl_safe.objectives.cost_critic import CostCriticLoss, ExpectedCostLoss
+from torchrl_safe.objectives.distillation import DistillationLoss
 from torchrl_safe.objectives.gaussian_cost_critic import GaussianCostLoss
 from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss, huber_quantile_loss
 from torchrl_safe.objectives.wcsac import SACLagLoss, WCSACLoss
@@ -20,6 +21,7 @@ __all__ = [
     "TABLE_6_1",
     "CEMLoss",
     "CostCriticLoss",
+    "DistillationLoss",
     "ExpectedCostLoss",
     "GaussianCostLoss",
     "KNNTrustRegion",

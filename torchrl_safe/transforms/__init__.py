@@ -1,8 +1,18 @@
-"""Transforms: cost tracking and adapters (later: safety mapping, intrinsic rewards)."""
+"""Transforms: cost tracking and adapters, safety mapping, displacement and k-NN rewards."""
 
 from torchrl_safe.transforms.cost_adapter import SafetyGymnasiumCostAdapter
+from torchrl_safe.transforms.displacement_reward import DisplacementReward
 from torchrl_safe.transforms.episode_cost import EpisodeCost
 from torchrl_safe.transforms.knn_reward import INTRINSIC_REWARD_KEY, KNNIntrinsicReward
 from torchrl_safe.transforms.reward_free import RewardFree
+from torchrl_safe.transforms.safety_mapping import SafetyMapping
 
-__all__ = ["EpisodeCost", "SafetyGymnasiumCostAdapter", "INTRINSIC_REWARD_KEY", "KNNIntrinsicReward", "RewardFree"]
+__all__ = [
+    "INTRINSIC_REWARD_KEY",
+    "DisplacementReward",
+    "EpisodeCost",
+    "KNNIntrinsicReward",
+    "RewardFree",
+    "SafetyGymnasiumCostAdapter",
+    "SafetyMapping",
+]
