@@ -3,9 +3,23 @@
 from torchrl_safe.envs.registry import available_envs, env_entry, make_env, register_env
 
 # Importing an env module registers its names.
-from torchrl_safe.envs import spy  # noqa: F401  (registers spy_unimodal, spy_bimodal)
-from torchrl_safe.envs.spy import SpyEnv
-from torchrl_safe.envs import navigation  # noqa: F401  (registers pointgoal, carbutton, static, sagui_*, ...)
+from torchrl_safe.envs import spy  # noqa: F401  (spy_unimodal, spy_bimodal)
+from torchrl_safe.envs import navigation  # noqa: F401  (pointgoal, carbutton, static, dynamic, sagui_*, ...)
+from torchrl_safe.envs import basicnav, classic_control  # noqa: F401  (basicnav, mountaincar, cartpole)
+from torchrl_safe.envs.basicnav import BasicNavEnv
+from torchrl_safe.envs.classic_control import ConstrainedCartPoleEnv, ConstrainedMountainCarEnv
 from torchrl_safe.envs.navigation import NavConfig, NavigationEnv
+from torchrl_safe.envs.spy import SpyEnv
 
-__all__ = ["available_envs", "env_entry", "make_env", "register_env", "SpyEnv", "NavConfig", "NavigationEnv"]
+__all__ = [
+    "available_envs",
+    "env_entry",
+    "make_env",
+    "register_env",
+    "BasicNavEnv",
+    "ConstrainedCartPoleEnv",
+    "ConstrainedMountainCarEnv",
+    "NavConfig",
+    "NavigationEnv",
+    "SpyEnv",
+]

@@ -1,6 +1,14 @@
-"""Loss modules: cost critics, WCSAC / SAC-Lag, KL-to-guide distillation (later: CEM)."""
+"""Loss modules: cost critics (expected, Gaussian, IQN), WCSAC / SAC-Lag, KL-to-guide distillation, CEM / MEPOL."""
 
 from torchrl_safe.objectives.builders import CRITICS, make_cost_critic, split_critic_config
+from torchrl_safe.objectives.cem import (
+    CHAPTER_6_COMMON,
+    TABLE_6_1,
+    CEMLoss,
+    KNNTrustRegion,
+    MEPOLLoss,
+    mean_episode_cost,
+)
 from torchrl_safe.objectives.cost_critic import CostCriticLoss, ExpectedCostLoss
 from torchrl_safe.objectives.distillation import DistillationLoss
 from torchrl_safe.objectives.gaussian_cost_critic import GaussianCostLoss
@@ -8,15 +16,21 @@ from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss, huber
 from torchrl_safe.objectives.wcsac import SACLagLoss, WCSACLoss
 
 __all__ = [
+    "CHAPTER_6_COMMON",
     "CRITICS",
+    "TABLE_6_1",
+    "CEMLoss",
     "CostCriticLoss",
     "DistillationLoss",
     "ExpectedCostLoss",
     "GaussianCostLoss",
+    "KNNTrustRegion",
+    "MEPOLLoss",
     "QuantileCostLoss",
     "SACLagLoss",
     "WCSACLoss",
     "huber_quantile_loss",
     "make_cost_critic",
+    "mean_episode_cost",
     "split_critic_config",
 ]
