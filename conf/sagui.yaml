@@ -2,11 +2,11 @@
 #   python recipes/sagui.py stage=all env=sagui_static
 #   python recipes/sagui.py stage=student guide=outputs/sagui/<run>/guide env=sagui_static sampling=linear_decay
 defaults:
-  - env: sagui_static
-  - critic: expected          # the student's safety critic (risk-averse SaGui: critic=gaussian|iqn, alpha<1)
-  - algo: sac_lag
   - network: default
   - schedule: default
+  - critic: expected          # the student's safety critic (risk-averse SaGui: critic=gaussian|iqn, alpha<1)
+  - algo: sac_lag
+  - env: sagui_static         # after network/schedule: the env config sets Table 5.1's sizes
   - sampling: control_switch
   - reg: sagui
   - logger: csv

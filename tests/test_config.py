@@ -53,3 +53,13 @@ def test_recipe_fails_before_training(tmp_path):
     assert proc.returncode != 0
     assert "alpha=2 is not allowed" in proc.stderr + proc.stdout
     assert not (tmp_path / "checkpoint.pt").exists() and not (tmp_path / "progress.csv").exists()
+
+
+def test_env_configs_set_their_network_and_schedule_defaults():
+    # Env configs come after network/schedule in every recipe's defaults, so their sizes win.
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        sagui = compose(config_name="sagui")
+        wcsac = compose(config_name="wcsac", overrides=["env=sagui_static"])
+    for cfg in (sagui, wcsac):
+        assert cfg.network.hidden_sizes == [32, 32] and cfg.schedule.batch_size == 32  # Table 5.1, Static
+    assert _cfg("env=pointgoal").network.hidden_sizes == [256, 256]

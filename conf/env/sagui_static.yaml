@@ -8,3 +8,5 @@ env:
   overrides: {}        # any NavConfig field, e.g. {lidar_bins: 8}
 network:
   hidden_sizes: [32, 32]     # Table 5.1
+schedule:
+  batch_size: 32             # Table 5.1
