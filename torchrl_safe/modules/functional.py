@@ -37,6 +37,21 @@ def ensemble_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | 
     return torch.baddbmm(bias.unsqueeze(-2), x.expand(weight.shape[0], *x.shape[-2:]), weight.transpose(-1, -2))
 
 
+def gather_params(params, paths, cache: dict) -> list[torch.Tensor]:
+    """The tensors of ``params`` at ``paths``, remembered per ``params`` object.
+
+    A TensorDict lookup costs microseconds; the list is rebuilt only when the first
+    entry is no longer the remembered tensor (e.g. after the loss was moved to a device).
+    """
+    key = id(params)
+    hit = cache.get(key)
+    if hit is not None and hit[0] is params and params.get(paths[0]) is hit[1][0]:
+        return hit[1]
+    plist = [params.get(path) for path in paths]
+    cache[key] = (params, plist)
+    return plist
+
+
 def _compile(module: nn.Module, prefix: tuple) -> tuple[Fn, list[tuple]] | None:
     """Return ``(fn(params, *inputs), paths)`` for ``module`` or ``None`` if not recognised.
 
@@ -93,9 +108,10 @@ class FunctionalNetwork:
         self.paths = list(paths)
         self.in_keys = list(in_keys)
         self.out_keys = list(out_keys)
+        self._cache: dict = {}
 
     def params(self, params, detach: bool = False) -> list[torch.Tensor]:
-        plist = [params.get(path) for path in self.paths]
+        plist = gather_params(params, self.paths, self._cache) if self.paths else []
         if detach:
             plist = [p.detach() for p in plist]
         return plist

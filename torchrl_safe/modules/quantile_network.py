@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MLP
 
-from torchrl_safe.modules.functional import _compile, ensemble_linear
+from torchrl_safe.modules.functional import _compile, ensemble_linear, gather_params
 from torchrl_safe.modules.networks import activation_class
 
 EMBEDDING_ACTIVATIONS = {"relu": nn.functional.relu, "sigmoid": torch.sigmoid}
@@ -133,9 +133,13 @@ class QuantileNetworkParts:
         self.trunk_paths, self.emb_paths, self.head_paths = list(trunk_paths), list(emb_paths), list(head_paths)
         self.embedding_dim = embedding_dim
         self.embedding_act = embedding_act
+        self._all_paths = self.trunk_paths + self.emb_paths + self.head_paths
+        self._cache: dict = {}
 
     def params(self, params, detach: bool = False):
-        groups = tuple([params.get(p) for p in paths] for paths in (self.trunk_paths, self.emb_paths, self.head_paths))
+        flat = gather_params(params, self._all_paths, self._cache)
+        a, b = len(self.trunk_paths), len(self.trunk_paths) + len(self.emb_paths)
+        groups = (flat[:a], flat[a:b], flat[b:])
         if detach:
             groups = tuple([p.detach() for p in g] for g in groups)
         return groups
