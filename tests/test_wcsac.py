@@ -168,3 +168,14 @@ def test_param_groups_scale_the_safety_learning_rate():
 def test_bad_alpha_is_refused(alpha):
     with pytest.raises(ValueError, match="alpha"):
         make_loss("gaussian", alpha=alpha)
+
+
+@pytest.mark.parametrize("critic", ["gaussian", "iqn"])
+def test_loaded_weights_are_used_after_load_state_dict(critic):
+    a, b = make_loss(critic, seed=0), make_loss(critic, seed=1)
+    td = batch()
+    run(a, td)  # the tensor-level path has now seen a's parameters
+    a.load_state_dict(b.state_dict())
+    out_a, out_b = run(a, td), run(b, td)
+    for key in LOSS_KEYS:
+        assert torch.allclose(out_a[key], out_b[key]), key
