@@ -1,0 +1,125 @@
+r"""Two replay buffers, guide samples and student samples, with an exact-count batch split.
+
+Control-switch sampling (Algorithm 6, lines 8-12) stores the guide's transitions in
+:math:`\mathcal D^\diamond` and the student's in :math:`\mathcal D^\circ`, and draws each batch with
+:math:`P_{\mathcal D^\circ} = 0.75` from the student's buffer (section 5.4.1). Here a batch of
+``B`` holds exactly ``⌊P·B + 1/2⌋`` student samples and ``B - round(P·B)`` guide samples
+(192 + 64 of 256, 24 + 8 of 32), rather than torchrl's ``ReplayBufferEnsemble``, whose split is
+only right on average.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_safe.collectors.switch_policy import GUIDE_ACTED_KEY
+
+
+class MixtureReplay:
+    """Guide and student buffers, split by the ``guide_acted`` entry the switch policy writes.
+
+    Args:
+        capacity: the size of **each** buffer (the published code gives each half the replay size).
+        student_fraction: :math:`P_{\\mathcal D^\\circ}`, the share of every batch drawn from the
+            student's buffer (0.75).
+        split_key: the bool entry telling which policy acted (``"guide_acted"``).
+        require_both: ``True`` (published): :meth:`ready` waits until both buffers hold a batch.
+            ``False``: updates may start once the buffers hold a batch together; until both hold
+            their share, a batch is topped up from the other buffer (a student that never pays a
+            cost would otherwise never be trained).
+        batch_size: the default batch size of :meth:`sample` and :meth:`ready` (so the buffer can
+            stand in for a torchrl replay buffer in a training loop).
+        device: the storage device.
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        student_fraction: float = 0.75,
+        split_key=GUIDE_ACTED_KEY,
+        require_both: bool = True,
+        batch_size: int | None = None,
+        device="cpu",
+    ):
+        if int(capacity) < 1:
+            raise ValueError(f"capacity={capacity} is not allowed: it must be >= 1.")
+        if not 0.0 <= student_fraction <= 1.0:
+            raise ValueError(f"student_fraction={student_fraction} is not allowed: it lies in [0, 1].")
+        if batch_size is not None and int(batch_size) < 1:
+            raise ValueError(f"batch_size={batch_size} is not allowed: it must be >= 1.")
+        self.batch_size = None if batch_size is None else int(batch_size)
+        self.require_both = bool(require_both)
+        self.capacity = int(capacity)
+        self.student_fraction = float(student_fraction)
+        self.split_key = split_key
+        self.student = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity, device=device))
+        self.guide = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity, device=device))
+
+    def split_counts(self, batch_size: int) -> tuple[int, int]:
+        """``(student, guide)`` sample counts of a batch of ``batch_size``."""
+        n_student = int(math.floor(self.student_fraction * batch_size + 0.5))
+        return n_student, batch_size - n_student
+
+    def extend(self, data: TensorDictBase) -> tuple[int, int]:
+        """Store a collected batch (any batch shape); returns how many went to (student, guide)."""
+        flat = data.reshape(-1)
+        acted = flat.get(self.split_key, None)
+        if acted is None:
+            raise KeyError(
+                f"MixtureReplay: the batch has no {self.split_key!r} entry; collect it with a GuideStudentPolicy."
+            )
+        acted = acted.reshape(flat.shape[0], -1).any(-1)
+        n_guide = int(acted.sum())
+        if n_guide:
+            self.guide.extend(flat[acted])
+        if n_guide < flat.shape[0]:
+            self.student.extend(flat[~acted])
+        return flat.shape[0] - n_guide, n_guide
+
+    def __len__(self) -> int:
+        return len(self.student) + len(self.guide)
+
+    def _batch(self, batch_size: int | None) -> int:
+        batch_size = self.batch_size if batch_size is None else batch_size
+        if batch_size is None:
+            raise ValueError("MixtureReplay: give batch_size here or when building the buffer.")
+        return int(batch_size)
+
+    def ready(self, batch_size: int | None = None) -> bool:
+        """True once both buffers hold at least ``batch_size`` samples (updates may start)."""
+        batch_size = self._batch(batch_size)
+        if not self.require_both:
+            return len(self) >= batch_size
+        return len(self.student) >= batch_size and len(self.guide) >= batch_size
+
+    def sample(self, batch_size: int | None = None) -> TensorDictBase:
+        """A batch of exactly ``⌊P·B + 1/2⌋`` student and the rest guide samples (student first)."""
+        batch_size = self._batch(batch_size)
+        n_student, n_guide = self.split_counts(batch_size)
+        if not self.require_both:  # top up from the other buffer while one lacks its share
+            if len(self.guide) < n_guide:
+                n_guide = len(self.guide)
+                n_student = batch_size - n_guide
+            elif len(self.student) < n_student:
+                n_student = len(self.student)
+                n_guide = batch_size - n_student
+        for name, n, buf in (("student", n_student, self.student), ("guide", n_guide, self.guide)):
+            if n and len(buf) == 0:
+                raise RuntimeError(f"MixtureReplay: the {name} buffer is empty; check ready(batch_size) first.")
+        parts = []
+        if n_student:
+            parts.append(self.student.sample(n_student))
+        if n_guide:
+            parts.append(self.guide.sample(n_guide))
+        return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
+
+    def state_dict(self) -> dict:
+        return {"student": self.student.state_dict(), "guide": self.guide.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.student.load_state_dict(state["student"])
+        self.guide.load_state_dict(state["guide"])
