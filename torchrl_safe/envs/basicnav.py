@@ -40,11 +40,12 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.registry import register_env
+from torchrl_safe.envs.specs import done_spec
 
 
 def _pair(value, name: str) -> tuple[float, float]:
@@ -132,12 +133,7 @@ class BasicNavEnv(EnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(*B, 2), device=self.device)
         self.reward_spec = Unbounded(shape=(*B, 1), device=self.device)
-        self.full_done_spec = Composite(
-            {k: Categorical(2, shape=(*B, 1), dtype=torch.bool, device=self.device)
-             for k in ("done", "terminated", "truncated")},
-            shape=B,
-            device=self.device,
-        )
+        self.full_done_spec = done_spec(B, self.device)
 
     def in_hazard(self, pos: torch.Tensor) -> torch.Tensor:
         """Boolean ``[...]``: whether each position ``[..., 2]`` lies strictly inside the hazard."""

@@ -51,11 +51,12 @@ import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.registry import register_env
+from torchrl_safe.envs.specs import done_spec
 
 
 class _ClassicControlEnv(EnvBase):
@@ -93,12 +94,7 @@ class _ClassicControlEnv(EnvBase):
         )
         self.action_spec = Bounded(-1.0, 1.0, shape=(*B, 1), device=self.device)
         self.reward_spec = Unbounded(shape=(*B, 1), device=self.device)
-        self.full_done_spec = Composite(
-            {k: Categorical(2, shape=(*B, 1), dtype=torch.bool, device=self.device)
-             for k in ("done", "terminated", "truncated")},
-            shape=B,
-            device=self.device,
-        )
+        self.full_done_spec = done_spec(B, self.device)
 
     def _uniform(self, low, high, shape):
         return low + (high - low) * torch.rand(shape, generator=self._rng, device=self.device)

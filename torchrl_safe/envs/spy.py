@@ -33,6 +33,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.registry import register_env
+from torchrl_safe.envs.specs import done_spec
 
 RETIREMENT_CHECKS = ("once", "every")
 
@@ -99,12 +100,7 @@ class SpyEnv(EnvBase):
         )
         self.action_spec = Bounded(0.0, 1.0, shape=(*B, 1), device=self.device)
         self.reward_spec = Unbounded(shape=(*B, 1), device=self.device)
-        self.full_done_spec = Composite(
-            {k: Categorical(2, shape=(*B, 1), dtype=torch.bool, device=self.device)
-             for k in ("done", "terminated", "truncated")},
-            shape=B,
-            device=self.device,
-        )
+        self.full_done_spec = done_spec(B, self.device)
 
     # -- helpers -------------------------------------------------------------------
     def _observe(self) -> torch.Tensor:
