@@ -8,6 +8,6 @@ schedule:
   init_random_frames: 500      # uniform-random warm-up steps
   update_after: 500            # first update once this many frames were collected
   log_every: 1000              # frames between log rows
-  eval_every: 0                # frames between periodic evaluations (0: only the final one)
+  eval_every: 10000            # frames between periodic evaluations (0: only the final one)
   eval_episodes_during_training: 10
   checkpoint_every: 5000       # frames between checkpoints (0: only at the end)
