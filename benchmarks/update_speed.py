@@ -12,8 +12,10 @@ table shows medians. Targets: ours / twin >= 0.9 for each algorithm; the IQN ste
 
     PYTHONPATH=. python benchmarks/update_speed.py [--repeats 7] [--updates 40]
 
-Measured with torch's default thread count; the machine may be shared, so read the ratios
-(measured side by side) rather than the absolute rates.
+Measured with torch's default thread count unless ``--threads`` is given; the machine may be
+shared, so read the ratios (measured side by side) rather than the absolute rates. On a
+loaded 2-core machine two intra-op threads make every timing erratic (one-off stalls of 10x);
+``--threads 1`` gives repeatable ratios there.
 """
 
 from __future__ import annotations
