@@ -56,6 +56,7 @@ from torchrl_safe.training import (  # noqa: E402
     build_optimizer,
     build_replay,
     build_target_updater,
+    checkpoint_frames,
     evaluate_policy,
     validate_wcsac_config,
 )
@@ -201,10 +202,12 @@ def train_guide(cfg, run_dir: Path) -> Path:
         {
             "alpha": 1.0,
             "cost_limit": d,
-            "critic": {"name": "expected"},
             "algo": {"fixed_entropy_weight": bool(g.fixed_entropy_weight), "init_entropy_weight": float(g.entropy_weight)},
         },
     )
+    # The guide is SAC-Lag whatever the student's critic: replace the critic node (a merge would keep the
+    # student's Gaussian/IQN settings). Published guide: safety-weight lr x50, damping 10.
+    guide_cfg.critic = OmegaConf.create({"name": "expected", "safety_lr_multiplier": 50.0, "damping_scale": 10.0})
     actor, actor_net = build_actor(env, cfg.network)
     loss, d_bar = build_loss(guide_cfg, env, actor)
     print(f"guide: SAC-Lag on {name} (reward: {g.auxiliary_reward}), d={d:g}, d̄={d_bar:.4f}; {run_dir}")
@@ -219,7 +222,8 @@ def train_guide(cfg, run_dir: Path) -> Path:
         schedule=Schedule.from_config(g.total_frames, {**OmegaConf.to_container(cfg.schedule), "eval_every": 0}),
         run_dir=str(run_dir),
         seed=cfg.seed,
-        logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_guide", project=cfg.logger.project),
+        logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_guide", project=cfg.logger.project,
+                         resume_frames=checkpoint_frames(run_dir) if cfg.resume else None),
     )
     trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
     path = save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
@@ -297,7 +301,12 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     test_plain = student_env(cfg.seed + 1_000_003, eval_worlds, False)
     test_switch = student_env(cfg.seed + 2_000_003, eval_worlds, True)
     exploration = EXPLORATION[cfg.test_exploration]
+    # On resume, keep the epoch rows up to the checkpoint (later ones are recomputed).
+    resume_frames = checkpoint_frames(run_dir) if cfg.resume else None
     curves: list[dict] = []
+    if resume_frames is not None and (run_dir / "curves.json").exists():
+        rows = json.loads((run_dir / "curves.json").read_text())["rows"]
+        curves = [r for r in rows if r["frames"] <= resume_frames]
 
     def test_epoch(_episodes: int) -> dict:
         frames = tap.frames
@@ -334,7 +343,8 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
         schedule=schedule,
         run_dir=str(run_dir),
         seed=cfg.seed,
-        logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_student", project=cfg.logger.project),
+        logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_student", project=cfg.logger.project,
+                         resume_frames=resume_frames),
         evaluate=test_epoch,
         eval_episodes=cfg.test_episodes,
         extra_state={"policy": policy},

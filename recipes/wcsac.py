@@ -36,6 +36,7 @@ from torchrl_safe.training import (  # noqa: E402
     build_optimizer,
     build_replay,
     build_target_updater,
+    checkpoint_frames,
     episode_cost_limit,
     evaluate_policy,
     validate_wcsac_config,
@@ -99,12 +100,10 @@ def _summary(metrics: dict) -> dict:
 
 
 def _checkpoint_frames(run_dir: Path) -> int:
-    from torchrl_safe.training import Checkpointer
-
-    ckpt = Checkpointer(run_dir)
-    if not ckpt.exists():
+    frames = checkpoint_frames(run_dir)
+    if frames is None:
         raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
-    return int(torch.load(ckpt.path, map_location="cpu", weights_only=False)["frames"])
+    return frames
 
 
 if __name__ == "__main__":

@@ -14,7 +14,11 @@ def test_discounted_limit_formula():
     # section 2.2: d(1 - g^T) / ((1 - g) T); about 0.1 d for g = 0.99, T = 1000
     assert discounted_cost_limit(25.0, 0.99, 1000) == pytest.approx(25 * (1 - 0.99**1000) / (0.01 * 1000))
     assert discounted_cost_limit(25.0, 0.99, 1000) == pytest.approx(2.5, rel=1e-4)
-    assert discounted_cost_limit(10.0, 1.0, 50) == pytest.approx(0.2)
+    # gamma = 1 is the continuous limit: the undiscounted episode budget itself
+    assert discounted_cost_limit(10.0, 1.0, 50) == pytest.approx(10.0)
+    assert discounted_cost_limit(10.0, 1.0 - 1e-7, 50) == pytest.approx(10.0, rel=1e-4)
+    assert discounted_cost_limit(10.0, 1.0 - 1e-7, 50, mode="state_average") == pytest.approx(
+        discounted_cost_limit(10.0, 1.0, 50, mode="state_average"), rel=1e-4)
     # the discounted value of spending d/T at each of T steps
     d, g, T = 15.0, 0.95, 40
     assert discounted_cost_limit(d, g, T) == pytest.approx(sum(d / T * g**t for t in range(T)))

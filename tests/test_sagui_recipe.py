@@ -61,3 +61,22 @@ def test_guide_then_student_end_to_end(tmp_path):
     assert (tmp_path / "student" / "curves.png").exists()
     assert (tmp_path / "student" / "policy.pt").exists()
     assert metrics["expected_cost"] >= 0.0
+
+
+def test_guide_is_sac_lag_whatever_the_student_critic_and_student_resumes(tmp_path):
+    recipe = load_recipe()
+    small = ["schedule.frames_per_batch=100", "schedule.updates_per_batch=1", "schedule.batch_size=16",
+             "schedule.update_after=100", "schedule.init_random_frames=100", "schedule.checkpoint_every=100",
+             "network.hidden_sizes=[8]", "env.eval_num_envs=2", "guide_training.auxiliary_reward=none",
+             "guide_training.total_frames=200", "guide_training.eval_episodes=2", "epoch_frames=100",
+             "test_episodes=1", "eval_episodes=2", "logger=csv", "critic=gaussian", "alpha=0.5"]
+    recipe.train_guide(config("stage=all", *small), tmp_path / "guide")  # the student's gaussian settings stay out
+    recipe.train_student(config("stage=all", *small, "total_frames=200"), tmp_path / "guide", tmp_path / "student")
+    recipe.train_student(config("stage=all", *small, "total_frames=300", "resume=true"), tmp_path / "guide",
+                         tmp_path / "student")
+    rows = json.loads((tmp_path / "student" / "curves.json").read_text())["rows"]
+    assert [r["frames"] for r in rows] == [100, 200, 300]
+    with open(tmp_path / "student" / "progress.csv") as f:
+        frames = [int(float(line.split(",")[0])) for line in list(f)[1:]]
+    # progress.csv survives the resume: every epoch's test row (100, 200, 300) is there, in order
+    assert frames == sorted(frames) and set(frames) == {100, 200, 300}

@@ -45,7 +45,7 @@ def discounted_cost_limit(cost_limit, gamma: float, horizon: int, mode: str = "i
       episodes the two agree (``T = 1000``, ``gamma = 0.99``: 0.100 d vs 0.090 d); for the
       Spy game (``T = 100``) the first allows about 1.7 d per episode.
 
-    ``gamma = 1`` gives ``d / T`` and ``d (T + 1) / (2 T)``.
+    ``gamma = 1`` (the limits as gamma -> 1) gives ``d`` and ``d (T + 1) / (2 T)``.
 
     Args:
         cost_limit: the episode cost limit ``d`` (float, or a tensor with one entry
@@ -62,7 +62,7 @@ def discounted_cost_limit(cost_limit, gamma: float, horizon: int, mode: str = "i
         raise ValueError(f"mode={mode!r} is not allowed; allowed: {', '.join(LIMIT_MODES)}.")
     T = horizon
     if mode == "initial":
-        factor = 1.0 / T if gamma == 1.0 else (1.0 - gamma**T) / ((1.0 - gamma) * T)
+        factor = 1.0 if gamma == 1.0 else (1.0 - gamma**T) / ((1.0 - gamma) * T)
     elif gamma == 1.0:
         factor = (T + 1) / (2.0 * T)
     else:

@@ -10,7 +10,7 @@ from torchrl_safe.training.builders import (
     build_target_updater,
     episode_cost_limit,
 )
-from torchrl_safe.training.checkpoint import Checkpointer
+from torchrl_safe.training.checkpoint import Checkpointer, checkpoint_frames
 from torchrl_safe.training.config import ConfigError, validate_schedule, validate_wcsac_config
 from torchrl_safe.training.evaluate import build_eval_env, evaluate_policy
 from torchrl_safe.training.off_policy import OffPolicyTrainer, Schedule, sum_losses
@@ -18,6 +18,7 @@ from torchrl_safe.training.run_log import RunLogger
 
 __all__ = [
     "Checkpointer",
+    "checkpoint_frames",
     "ConfigError",
     "OffPolicyTrainer",
     "RunLogger",

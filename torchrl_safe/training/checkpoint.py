@@ -59,3 +59,11 @@ class Checkpointer:
         payload = torch.load(self.path, map_location="cpu", weights_only=False)
         set_rng_state(payload["rng"])
         return payload
+
+
+def checkpoint_frames(run_dir) -> int | None:
+    """The frame count of ``run_dir``'s checkpoint, or None if it has none."""
+    path = Path(run_dir) / CHECKPOINT_NAME
+    if not path.exists():
+        return None
+    return int(torch.load(path, map_location="cpu", weights_only=False)["frames"])
