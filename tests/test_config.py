@@ -63,3 +63,13 @@ def test_env_configs_set_their_network_and_schedule_defaults():
     for cfg in (sagui, wcsac):
         assert cfg.network.hidden_sizes == [32, 32] and cfg.schedule.batch_size == 32  # Table 5.1, Static
     assert _cfg("env=pointgoal").network.hidden_sizes == [256, 256]
+
+
+def test_safety_weight_settings_in_the_critic_node_take_effect():
+    from torchrl_safe.training import build_actor, build_env, build_loss
+
+    cfg = _cfg("+critic.fixed_safety_weight=true", "+critic.init_safety_weight=2.0")
+    env = build_env(cfg.env, seed=0)
+    actor, _ = build_actor(env, cfg.network)
+    loss, _ = build_loss(cfg, env, actor)
+    assert loss.safety_weight.item() == 2.0 and "raw_safety_weight" not in dict(loss.named_parameters())
