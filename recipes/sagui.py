@@ -273,6 +273,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
         regularization=cfg.reg.name,
         kl_weight=float(cfg.reg.kl_weight or 0.0),
         decay_updates=updates_total if cfg.reg.name == "decreg" else None,
+        ratio_in_square=bool(cfg.sampling.get("ratio_in_square", False)),
         alpha=float(cfg.alpha),
         gamma=cfg.algo.gamma,
         num_qvalue_nets=cfg.algo.num_qvalue_nets,

@@ -152,3 +152,17 @@ def test_risk_averse_student_with_any_cost_critic(critic):
     total = sum(v for k, v in outs[0].items() if k.startswith("loss"))
     total.backward()
     assert all(p.grad is not None for p in actor.parameters())
+
+
+def test_published_ratio_inside_the_squared_critic_error():
+    loss = make_loss("sagui", ratio_in_square=True)
+    td = toy_batch(32)
+    outs = []
+    for scale in (1.0, 0.5):
+        torch.manual_seed(3)
+        b = td.clone()
+        b["importance_ratio"] = torch.full((32, 1), scale)
+        outs.append(loss(b))
+    for key in ("loss_qvalue", "loss_cost"):  # ((target - Q) * 0.5)^2 = 0.25 (target - Q)^2
+        assert outs[1][key].item() == pytest.approx(0.25 * outs[0][key].item(), rel=1e-4), key
+    assert outs[1]["loss_actor"].item() == pytest.approx(0.5 * outs[0]["loss_actor"].item(), rel=1e-4)

@@ -3,4 +3,5 @@
 sampling:
   mode: linear_decay
   ratio_clip: [0.1, 2.0]
+  ratio_in_square: false     # true: the published ((target - Q) * rho)^2 critic errors (default: rho * error^2)
   student_fraction: null

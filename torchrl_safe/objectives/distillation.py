@@ -56,6 +56,9 @@ class DistillationLoss(WCSACLoss):
             what :meth:`set_progress` last set.
         guide_log_prob_min: optional lower clip of :math:`r^\diamond` (a guide that is very
             confident elsewhere gives very negative values); ``None`` keeps it as is.
+        ratio_in_square: put the importance ratio inside the critics' squared errors,
+            ``((target - Q) ρ)²`` as the published code does, instead of weighting them by ``ρ``.
+            The actor loss is weighted by ``ρ`` either way.
         **kwargs: the other :class:`WCSACLoss` settings.
     """
 
@@ -83,6 +86,7 @@ class DistillationLoss(WCSACLoss):
         kl_weight: float = 1.0,
         decay_updates: int | None = None,
         guide_log_prob_min: float | None = None,
+        ratio_in_square: bool = False,
         **kwargs,
     ):
         if regularization not in REGULARIZATIONS:
@@ -97,6 +101,7 @@ class DistillationLoss(WCSACLoss):
         self.regularization = regularization
         self.kl_weight_value = float(kl_weight)
         self.guide_log_prob_min = guide_log_prob_min
+        self.ratio_in_square = bool(ratio_in_square)
         self.register_buffer("progress", torch.zeros(()))
         self._sync_cost_critic_keys()
 
@@ -145,6 +150,12 @@ class DistillationLoss(WCSACLoss):
         if self.regularization == "none":
             return reward
         return reward + self.kl_weight * self._guide_reward(tensordict).reshape(reward.shape)
+
+    def _critic_weight(self, weight):
+        """Ratios weight squared critic errors linearly; ``ratio_in_square`` gives the published ((target - Q) ρ)²."""
+        if weight is None or not self.ratio_in_square:
+            return weight
+        return weight.pow(2)
 
     def _target_entropy_weight(self) -> torch.Tensor:
         return self.entropy_weight.detach() + self.kl_weight

@@ -256,6 +256,10 @@ class WCSACLoss(LossModule):
         """The entropy weight in the critic target and actor loss (a hook for SaGui)."""
         return self.entropy_weight.detach()
 
+    def _critic_weight(self, weight: torch.Tensor | None) -> torch.Tensor | None:
+        """The per-sample weight of the critic losses (a hook: SaGui can square the ratios)."""
+        return weight
+
     def _actor_extra(self, tensordict: TensorDictBase, action: torch.Tensor) -> torch.Tensor | None:
         """A per-sample term added to the actor loss (a hook for SaGui)."""
         return None
@@ -276,7 +280,8 @@ class WCSACLoss(LossModule):
             not_done = (~next_td.get(keys.terminated)).to(next_q.dtype)
             target = self._reward(tensordict) + self.gamma * not_done * (next_q - beta * next_log_prob)
         q = self._q_values(tensordict, self.qvalue_network_params)
-        q_weight = None if weight is None else weight.unsqueeze(0)  # q has a leading critic dimension
+        critic_weight = self._critic_weight(weight)
+        q_weight = None if critic_weight is None else critic_weight.unsqueeze(0)  # q has a leading critic dimension
         loss_qvalue = weighted_mean(0.5 * (q - target.unsqueeze(0)).pow(2), q_weight) * self.num_qvalue_nets
 
         # Actor sample (eq 3.13) and the cost critic: its own loss given the same next
@@ -284,6 +289,8 @@ class WCSACLoss(LossModule):
         action, log_prob = self._policy_sample(tensordict, self.actor_network_params)
         critic_td = tensordict.copy()
         critic_td.set("next", next_td)
+        if critic_weight is not weight:
+            critic_td.set(keys.sample_weight, critic_weight)
         cost_out, risk_buffer, risk_pi = self.cost_critic.loss_and_risks(critic_td, action, self.alpha)
         q_pi = self._q_values(tensordict, self.qvalue_network_params, action=action, detach=True).min(0).values
         with torch.no_grad():
