@@ -33,14 +33,12 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs import Compose, RewardSum, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from torchrl_safe.collectors import MODES, GuideStudentPolicy, MixtureReplay, add_switch_state  # noqa: E402
 from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
-from torchrl_safe.envs import make_env  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table, plot_training_curves, run_episodes  # noqa: E402
 from torchrl_safe.modules import build_state_action_critic, load_policy, save_policy  # noqa: E402
 from torchrl_safe.objectives import DistillationLoss  # noqa: E402
@@ -52,6 +50,7 @@ from torchrl_safe.training import (  # noqa: E402
     RunLogger,
     Schedule,
     build_actor,
+    build_env,
     build_loss,
     build_optimizer,
     build_replay,
@@ -62,7 +61,7 @@ from torchrl_safe.training import (  # noqa: E402
 )
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training.config import require_choice, require_number  # noqa: E402
-from torchrl_safe.transforms import DisplacementReward, EpisodeCost, SafetyMapping  # noqa: E402
+from torchrl_safe.transforms import DisplacementReward, SafetyMapping  # noqa: E402
 
 STAGES = ("guide", "student", "all")
 EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
@@ -127,17 +126,6 @@ def guide_file(path) -> Path:
     raise FileNotFoundError(f"No guide policy.pt at {path}.")
 
 
-def _overrides(env_cfg) -> dict:
-    overrides = env_cfg.get("overrides", {}) or {}
-    return OmegaConf.to_container(overrides, resolve=True) if OmegaConf.is_config(overrides) else dict(overrides)
-
-
-def _env(name, env_cfg, seed, num_envs, first=(), last=()):
-    """``make_env`` plus episode sums; ``first`` transforms run before the sums (reward shaping)."""
-    base = make_env(name, batch_size=num_envs, seed=seed, **_overrides(env_cfg))
-    return TransformedEnv(base, Compose(*first, EpisodeCost(), RewardSum(), *last))
-
-
 def observation_keys(env) -> list:
     """The ordered observation parts of a (transformed) env: the navigation envs' part names, else ``observation``."""
     base = getattr(env, "base_env", env)
@@ -195,7 +183,7 @@ def train_guide(cfg, run_dir: Path) -> Path:
         return (DisplacementReward(position_key=g.position_key, scale=g.displacement_scale, mode="replace"),)
 
     num_envs = cfg.env.num_envs
-    env = _env(name, cfg.env, cfg.seed, num_envs, first())
+    env = build_env(cfg.env, cfg.seed, num_envs, name=name, reward_transforms=first())
     d = float(g.cost_limit if g.cost_limit is not None else env.base_env.cost_limit)
     guide_cfg = OmegaConf.merge(
         cfg,
@@ -211,9 +199,10 @@ def train_guide(cfg, run_dir: Path) -> Path:
     actor, actor_net = build_actor(env, cfg.network)
     loss, d_bar = build_loss(guide_cfg, env, actor)
     print(f"guide: SAC-Lag on {name} (reward: {g.auxiliary_reward}), d={d:g}, d̄={d_bar:.4f}; {run_dir}")
-    eval_env = _env(name, cfg.env, cfg.seed + 1_000_003, cfg.env.get("eval_num_envs", 10), first())
+    eval_env = build_env(cfg.env, cfg.seed + 1_000_003, cfg.env.get("eval_num_envs", 10), name=name,
+                         reward_transforms=first())
     trainer = OffPolicyTrainer(
-        make_env=lambda seed: _env(name, cfg.env, seed, num_envs, first()),
+        make_env=lambda seed: build_env(cfg.env, seed, num_envs, name=name, reward_transforms=first()),
         policy=actor,
         loss=loss,
         optimizer=build_optimizer(loss, cfg.algo.lr),
@@ -243,9 +232,8 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     eval_worlds = cfg.env.get("eval_num_envs", 10)
 
     def student_env(seed, worlds, switch: bool):
-        probe = make_env(name, batch_size=worlds, seed=seed, **_overrides(cfg.env))
-        mapping = SafetyMapping.for_env(probe, guide_keys)
-        env = TransformedEnv(probe, Compose(EpisodeCost(), RewardSum(), mapping))
+        env = build_env(cfg.env, seed, worlds, name=name)
+        env.append_transform(SafetyMapping.for_env(env.base_env, guide_keys))
         return add_switch_state(env) if switch else env
 
     env = student_env(cfg.seed, num_envs, True)

@@ -121,8 +121,6 @@ def test_safety_gymnasium_cost_adapter_reshapes_and_casts():
 
 
 def test_episode_cost_needs_a_cost_entry():
-    from torchrl.envs import GymEnv  # noqa: F401  (only for the error path; not instantiated)
-
     class _NoCost(_Countdown):
         def __init__(self):
             super().__init__()

@@ -88,10 +88,8 @@ def test_for_env_prefers_named_parts():
 
 
 def test_mapping_on_the_navigation_student_guide_pair():
-    from torchrl_safe.envs import available_envs, make_env
+    from torchrl_safe.envs import make_env
 
-    if "sagui_static" not in available_envs():
-        pytest.skip("the navigation envs are not installed in this checkout")
     student = make_env("sagui_static", batch_size=2, seed=0)
     guide = make_env("sagui_static_guide", batch_size=2, seed=0)
     guide_keys = list(guide.obs_part_names)

@@ -43,7 +43,8 @@ def discounted_cost_limit(cost_limit, gamma: float, horizon: int, mode: str = "i
       which is what the buffer-averaged constraint of eq 2.9 / 3.14 actually compares with
       when the critic sees the time step (e.g. the Spy game's mission counter). For long
       episodes the two agree (``T = 1000``, ``gamma = 0.99``: 0.100 d vs 0.090 d); for the
-      Spy game (``T = 100``) the first allows about 1.7 d per episode.
+      Spy game (``T = 100``, ``gamma = 0.99``) they are 0.634 d and 0.372 d, so a constant-action
+      policy held to the first would spend about 1.7 d per episode.
 
     ``gamma = 1`` (the limits as gamma -> 1) gives ``d`` and ``d (T + 1) / (2 T)``.
 

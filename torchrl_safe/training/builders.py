@@ -7,6 +7,7 @@ parameter such as the risk level travels config -> builder -> loss exactly once.
 from __future__ import annotations
 
 import torch
+from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
 from torchrl.objectives import SACLoss, SoftUpdate
@@ -19,27 +20,34 @@ from torchrl_safe.objectives.builders import make_cost_critic
 from torchrl_safe.transforms import EpisodeCost
 
 
-def _plain(node) -> dict:
-    """A config node (OmegaConf or dict) as a plain dict."""
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(node):
-            return OmegaConf.to_container(node, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
+def config_dict(node) -> dict:
+    """A config node (OmegaConf or mapping, possibly None) as a plain dict."""
+    if OmegaConf.is_config(node):
+        return OmegaConf.to_container(node, resolve=True)
     return dict(node or {})
 
 
-def build_env(env_cfg, seed: int, num_envs: int | None = None, extra_transforms=()) -> TransformedEnv:
-    """``make_env(env.name, ...)`` with episode reward and cost sums (``EpisodeCost``, ``RewardSum``)."""
+def env_overrides(env_cfg) -> dict:
+    """The ``make_env`` keyword overrides of an env config node (``env.overrides``)."""
+    return config_dict(env_cfg.get("overrides", {}))
+
+
+def build_env(
+    env_cfg, seed: int, num_envs: int | None = None, extra_transforms=(), *, name: str | None = None,
+    reward_transforms=(),
+) -> TransformedEnv:
+    """``make_env(env.name, ...)`` with episode reward and cost sums (``EpisodeCost``, ``RewardSum``).
+
+    ``reward_transforms`` run before the sums (reward shaping the episode return should count),
+    ``extra_transforms`` after them; ``name`` builds another registered env with the same overrides.
+    """
     base = make_env(
-        env_cfg["name"],
+        name or env_cfg["name"],
         batch_size=num_envs or env_cfg.get("num_envs", 1),
         seed=seed,
-        **_plain(env_cfg.get("overrides", {})),
+        **env_overrides(env_cfg),
     )
-    return TransformedEnv(base, Compose(EpisodeCost(), RewardSum(), *extra_transforms))
+    return TransformedEnv(base, Compose(*reward_transforms, EpisodeCost(), RewardSum(), *extra_transforms))
 
 
 def env_dims(env: EnvBase, observation_key="observation") -> tuple[int, int, torch.Tensor, torch.Tensor]:
@@ -77,7 +85,7 @@ def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
     ``alpha`` (the expected critic at ``alpha = 1`` is SAC-Lag); ``sac`` is torchrl's
     :class:`~torchrl.objectives.SACLoss`.
     """
-    algo, critic_cfg, net_cfg = cfg["algo"], _plain(cfg["critic"]), cfg["network"]
+    algo, critic_cfg, net_cfg = cfg["algo"], config_dict(cfg["critic"]), cfg["network"]
     obs_dim, act_dim, _, _ = env_dims(env)
     hidden, activation = list(net_cfg["hidden_sizes"]), net_cfg.get("activation", "relu")
     horizon = int(env.max_episode_steps)

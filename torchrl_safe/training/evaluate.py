@@ -9,10 +9,10 @@ import torch
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_safe.envs import make_env
+from torchrl_safe.training.builders import env_overrides
 from torchrl_safe.evaluation import (
     DEFAULT_ALPHAS,
     episode_metrics,
-    format_metrics_table,
     plot_cost_distribution,
     run_episodes,
 )
@@ -22,16 +22,8 @@ EXPLORATION = {"deterministic": ExplorationType.DETERMINISTIC, "random": Explora
 
 def build_eval_env(env_cfg, seed: int, num_envs: int | None = None):
     """The evaluation env: ``env.eval_num_envs`` worlds (default 16), its own seed stream."""
-    overrides = env_cfg.get("overrides", {}) or {}
-    try:
-        from omegaconf import OmegaConf
-
-        if OmegaConf.is_config(overrides):
-            overrides = OmegaConf.to_container(overrides, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
     n = num_envs or env_cfg.get("eval_num_envs", 16)
-    return make_env(env_cfg["name"], batch_size=n, seed=seed + 1_000_003, **overrides)
+    return make_env(env_cfg["name"], batch_size=n, seed=seed + 1_000_003, **env_overrides(env_cfg))
 
 
 def evaluate_policy(
@@ -63,4 +55,4 @@ def evaluate_policy(
     return metrics
 
 
-__all__ = ["build_eval_env", "evaluate_policy", "format_metrics_table"]
+__all__ = ["build_eval_env", "evaluate_policy"]
