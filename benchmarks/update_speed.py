@@ -1,10 +1,11 @@
 r"""Gradient updates per second of SAC-Lag, WCSAC-GS and WCSAC-IQN against hand-written PyTorch twins.
 
 Setup (issue 3): batch 256, 2×256 ReLU networks, observation 60, action 2. Each of our
-updates is ``WCSACLoss`` forward + one backward of the summed losses + one Adam step
-(``loss.param_groups``) + ``SoftUpdate``. Its twin (:class:`HandwrittenWCSAC`) computes the
-same losses with plain tensors and lists of weights (separate twin critics, one fused
-backward, the same Adam groups, ``torch._foreach_lerp_`` for Polyak averaging).
+updates is ``WCSACLoss`` forward + one backward of the summed losses + one step of the
+recipes' optimizer (``build_optimizer``: fused Adam over ``loss.param_groups``) + their target
+updater (``build_target_updater``). Its twin (:class:`HandwrittenWCSAC`) computes the same
+losses with plain tensors and lists of weights (separate twin critics, one backward, the same
+fused Adam groups, ``torch._foreach_lerp_`` for Polyak averaging).
 
 Configurations and implementations are measured interleaved, ``--repeats`` times, and the
 table shows medians. Targets: ours / twin >= 0.9 for each algorithm; the IQN step at most
@@ -29,10 +30,10 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 from torch.nn import functional as F
-from torchrl.objectives import SoftUpdate
 
 from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
 from torchrl_safe.objectives import WCSACLoss, make_cost_critic
+from torchrl_safe.training import build_optimizer, build_target_updater, keep_freed_memory
 
 LOG2 = math.log(2.0)
 HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -92,7 +93,8 @@ class HandwrittenWCSAC:
         self.raw_omega = nn.Parameter(torch.zeros(1))
         self.target_entropy = -float(act_dim)
         main = self.actor + [p for n in self.q for p in n] + [p for n in self.c for p in n] + [self.raw_beta]
-        self.optim = torch.optim.Adam([{"params": main, "lr": lr}, {"params": [self.raw_omega], "lr": lr * safety_lr_multiplier}])
+        self.optim = torch.optim.Adam([{"params": main, "lr": lr}, {"params": [self.raw_omega], "lr": lr * safety_lr_multiplier}],
+                                      fused=True)
         self._online = [p for n in self.q + self.c for p in n]
         self._target = [p for n in self.q_t + self.c_t for p in n]
         self._freqs = math.pi * torch.arange(1, embedding_dim + 1, dtype=torch.float32)
@@ -224,7 +226,7 @@ class HandwrittenWCSAC:
 # Ours
 # ----------------------------------------------------------------------------------------
 class OursWCSAC:
-    """``WCSACLoss`` + Adam over ``param_groups`` + ``SoftUpdate``: one gradient update per :meth:`update`."""
+    """``WCSACLoss`` + the recipes' optimizer and target updater: one gradient update per :meth:`update`."""
 
     def __init__(self, critic, obs_dim, act_dim, hidden=(256, 256), cost_limit=0.5, alpha=1.0, gamma=0.99,
                  damping=10.0, lr=1e-3, safety_lr_multiplier=1.0, tau=0.005, **critic_cfg):
@@ -233,8 +235,8 @@ class OursWCSAC:
         cost_critic = make_cost_critic(critic, obs_dim, act_dim, hidden, gamma=gamma, **critic_cfg)
         self.loss = WCSACLoss(actor, qnet, cost_critic, cost_limit=cost_limit, alpha=alpha, gamma=gamma,
                               damping_scale=damping, safety_lr_multiplier=safety_lr_multiplier, action_dim=act_dim)
-        self.optim = torch.optim.Adam(self.loss.param_groups(lr))
-        self.updater = SoftUpdate(self.loss, tau=tau)
+        self.optim = build_optimizer(self.loss, lr)
+        self.updater = build_target_updater(self.loss, tau)
 
     def update(self, td):
         out = self.loss(td)
@@ -293,6 +295,7 @@ def main():
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the recipes do; process-wide, so both implementations get it
     torch.manual_seed(0)
     hidden = (args.hidden, args.hidden)
     batches = [make_batch(args.batch, args.obs, args.act, seed=s) for s in range(4)]

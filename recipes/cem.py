@@ -47,6 +47,7 @@ from torchrl_safe.training import (  # noqa: E402
     build_optimizer,
     build_replay,
     build_target_updater,
+    configure_cpu,
 )
 from torchrl_safe.training.config import require_choice, require_number, validate_schedule  # noqa: E402
 from torchrl_safe.transforms import KNNIntrinsicReward, RewardFree  # noqa: E402
@@ -268,7 +269,7 @@ def run_exploration(cfg: dict, run_dir) -> dict:
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg["seed"])
-    torch.set_num_threads(cfg["threads"])
+    configure_cpu(cfg["threads"])
     if cfg["algo"]["name"] in ON_POLICY:
         info = run_on_policy(cfg, run_dir)
         from torchrl_safe.modules import load_policy

@@ -56,6 +56,7 @@ from torchrl_safe.training import (  # noqa: E402
     build_replay,
     build_target_updater,
     checkpoint_frames,
+    configure_cpu,
     evaluate_policy,
     validate_wcsac_config,
 )
@@ -359,7 +360,7 @@ def main(cfg: DictConfig) -> dict:
         raise SystemExit(f"Invalid configuration: {err}") from None
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads)
+    configure_cpu(cfg.threads)
     guide = Path(cfg.guide) if cfg.guide else None
     if cfg.stage in ("guide", "all"):
         guide = train_guide(cfg, run_dir / "guide")

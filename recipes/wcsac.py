@@ -37,6 +37,7 @@ from torchrl_safe.training import (  # noqa: E402
     build_replay,
     build_target_updater,
     checkpoint_frames,
+    configure_cpu,
     episode_cost_limit,
     evaluate_policy,
     validate_wcsac_config,
@@ -53,7 +54,7 @@ def main(cfg: DictConfig) -> dict:
         raise SystemExit(f"Invalid configuration: {err}") from None
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads)
+    configure_cpu(cfg.threads)
     d = episode_cost_limit(cfg)
 
     # 2. Env, actor, loss (reward critics + cost critic + weights), optimizer, targets, replay.

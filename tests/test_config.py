@@ -38,6 +38,7 @@ def test_defaults_are_valid():
         (["network.hidden_sizes=[16,0]"], "network.hidden_sizes=.* is not allowed"),
         (["algo=sac", "alpha=0.5"], "alpha=0.5 is not allowed with algo=sac"),
         (["logger.backend=paper"], "logger.backend='paper' is not allowed"),
+        (["threads=0"], r"threads=0 is not allowed: it must lie in \[1, inf\]"),
     ],
 )
 def test_bad_settings_are_named(overrides, message):

@@ -8,6 +8,7 @@ from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
 from torchrl_safe.modules import build_gaussian_cost_critic, build_quantile_cost_critic
+from torchrl_safe.modules.quantile_network import cosine_features, cosine_table
 from torchrl_safe.modules.risk import gaussian_cvar
 from torchrl_safe.objectives import (
     ExpectedCostLoss,
@@ -145,6 +146,67 @@ def test_huber_quantile_loss_matches_eq_2_11():
     assert torch.allclose(out, expected)
     assert torch.allclose(huber_quantile_loss(rho, tau, kappa=2.0), torch.tensor([0.7 * 2, 0.7 * 0.0625, 0.3 * 0.0625, 0.3 * 2]))
     assert torch.allclose(huber_quantile_loss(rho, tau, kappa=0.0), torch.tensor([2.1, 0.35, 0.15, 0.9]))
+
+
+@pytest.mark.parametrize("n", [1, 3, 64, 512])
+def test_cosine_table_matches_the_cosines(n):
+    tau = torch.cat([torch.rand(497), torch.tensor([0.0, 1.0, 0.5])])
+    exact = torch.cos(math.pi * tau.double().unsqueeze(-1) * torch.arange(1, n + 1, dtype=torch.float64))
+    table = cosine_table(tau.reshape(-1, 1), n)
+    assert table.shape == (n, tau.numel()) and table.is_contiguous()
+    assert (table.T.double() - exact).abs().max() < (2e-5 if n <= 64 else 2e-4)
+    assert cosine_features(tau.reshape(5, -1, 1), n).shape == (5, tau.numel() // 5, 1, n)
+    tau_grad = tau.clone().requires_grad_()
+    cosine_features(tau_grad, n).sum().backward()  # a differentiable path when tau needs a gradient
+    assert torch.isfinite(tau_grad.grad).all()
+
+
+@pytest.mark.parametrize("head", [(), (8,)])
+@pytest.mark.parametrize("shared", [False, True])
+def test_compiled_quantile_parts_equal_the_module(head, shared):
+    """The loss's tensor path (folded linear head, one-set-for-all-rows product) computes the module's maths."""
+    torch.manual_seed(0)
+    td_net = build_quantile_cost_critic(3, 2, (16, 12), embedding_dim=10, head_hidden_sizes=head, num_constraints=2)
+    net = td_net.module
+    parts = net.compile_parts(())
+    params = TensorDict.from_module(net)
+    p = parts.params(params)
+    obs, act = torch.randn(4, 6, 3), torch.randn(4, 6, 2)
+    tau = torch.rand(1, 1, 5) if shared else torch.rand(4, 6, 5)
+    fast = parts.quantiles(p, parts.features(p, obs, act), tau)
+    slow = net(obs, act, tau.expand(4, 6, 5))
+    assert fast.shape == slow.shape == (4, 6, 5, 2)
+    assert torch.allclose(fast, slow, atol=1e-5)
+    fast.sum().backward()
+    grads = [t.grad.clone() for t in params.values(True, True)]
+    for t in params.values(True, True):
+        t.grad = None
+    slow.sum().backward()
+    for g, t in zip(grads, params.values(True, True)):
+        assert torch.allclose(g, t.grad, atol=1e-4)
+
+
+@pytest.mark.parametrize("kappa", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("fractions", ["uniform", "random_width"])
+def test_quantile_loss_is_eq_4_3_elementwise(kappa, fractions):
+    """The fused per-row loss equals the elementwise Huber quantile loss with its averages."""
+    torch.manual_seed(0)
+    loss = QuantileCostLoss(build_quantile_cost_critic(1, 1, (8,)), kappa=kappa, fractions=fractions,
+                            num_quantiles=6, num_target_quantiles=4)
+    B = 5
+    z, target = torch.randn(B, 6, 1, requires_grad=True), torch.randn(B, 4, 1)
+    tau, w = torch.rand(B, 6), torch.rand(B, 4).softmax(-1)
+    rho = target.unsqueeze(-3) - z.unsqueeze(-2)  # [B, N, N', 1]
+    tau_i = tau[..., None, None]
+    if fractions == "uniform":
+        ref = huber_quantile_loss(rho, tau_i, kappa).mean(-2).sum(-2)
+    else:
+        ref = (huber_quantile_loss(rho, tau_i, kappa, normalise=False) * w[:, None, :, None]).sum(-2).mean(-2)
+    out = loss._quantile_loss(z, target, tau, w)
+    assert torch.allclose(out, ref, atol=1e-6)
+    g_out, = torch.autograd.grad(out.sum(), z)
+    g_ref, = torch.autograd.grad(ref.sum(), z)
+    assert torch.allclose(g_out, g_ref, atol=1e-6)
 
 
 @pytest.mark.parametrize("name", ["expected", "gaussian", "iqn"])

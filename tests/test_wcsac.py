@@ -10,7 +10,8 @@ from torchrl.objectives import SoftUpdate
 
 from benchmarks.update_speed import HandwrittenWCSAC, make_batch
 from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
-from torchrl_safe.objectives import SACLagLoss, WCSACLoss, make_cost_critic
+from torchrl_safe.objectives import FusedSoftUpdate, SACLagLoss, WCSACLoss, make_cost_critic
+from torchrl_safe.training import build_optimizer
 
 OBS, ACT, HID, B = 5, 2, (16, 16), 32
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_cost", "loss_entropy", "loss_safety")
@@ -136,11 +137,12 @@ def test_each_loss_reaches_only_its_own_parameters(critic):
             assert not t.requires_grad
 
 
+@pytest.mark.parametrize("updater_cls", [SoftUpdate, FusedSoftUpdate])
 @pytest.mark.parametrize("critic", ["expected", "gaussian", "iqn"])
-def test_soft_update_moves_every_target_including_the_cost_critic(critic):
+def test_soft_update_moves_every_target_including_the_cost_critic(critic, updater_cls):
     loss = make_loss(critic)
-    updater = SoftUpdate(loss, tau=0.1)
-    optim = torch.optim.Adam(loss.param_groups(1e-2))
+    updater = updater_cls(loss, tau=0.1)
+    optim = build_optimizer(loss, 1e-2)
     before = {n: [t.clone() for t in getattr(loss, n).values(True, True)] for n in ("target_qvalue_network_params", "target_cost_network_params")}
     out = run(loss, batch())
     optim.zero_grad()
@@ -179,3 +181,24 @@ def test_loaded_weights_are_used_after_load_state_dict(critic):
     out_a, out_b = run(a, td), run(b, td)
     for key in LOSS_KEYS:
         assert torch.allclose(out_a[key], out_b[key]), key
+
+
+def test_fused_updates_equal_the_stock_optimizer_and_soft_update():
+    """The recipes' fused Adam and one-call Polyak averaging give the stock numbers, also after
+    the parameters were replaced (``load_state_dict`` into a fresh loss, then a new updater)."""
+    fused, stock = make_loss("iqn"), make_loss("iqn")
+    stock.load_state_dict(fused.state_dict())
+    f_opt, s_opt = build_optimizer(fused, 1e-2), torch.optim.Adam(stock.param_groups(1e-2))
+    f_upd, s_upd = FusedSoftUpdate(fused, tau=0.2), SoftUpdate(stock, tau=0.2)
+    assert any(g.get("fused") for g in f_opt.param_groups)
+    for step in range(3):
+        for loss, opt, upd in ((fused, f_opt, f_upd), (stock, s_opt, s_upd)):
+            out = run(loss, batch(seed=step), seed=step)
+            opt.zero_grad()
+            sum(out[k] for k in LOSS_KEYS).backward()
+            opt.step()
+            upd.step()
+    a, b = fused.state_dict(), stock.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.allclose(a[key].float(), b[key].float(), atol=1e-5), key

@@ -28,12 +28,41 @@ from torchrl_safe.modules.functional import _compile, ensemble_linear, gather_pa
 from torchrl_safe.modules.networks import activation_class
 
 EMBEDDING_ACTIVATIONS = {"relu": nn.functional.relu, "sigmoid": torch.sigmoid}
+_IN_PLACE_ACTIVATIONS = {"relu": torch.relu_, "sigmoid": torch.sigmoid_}
+
+
+def cosine_table(tau: torch.Tensor, embedding_dim: int) -> torch.Tensor:
+    r""":math:`\cos(\pi i \tau)` for :math:`i = 1..n` as a contiguous ``[n, tau.numel()]`` table.
+
+    One :math:`\cos` and one :math:`\sin` per fraction, then angle addition
+    (:math:`\cos((m+j)\theta) = \cos m\theta\cos j\theta - \sin m\theta\sin j\theta`, and the
+    same for :math:`\sin`) doubles the known frequencies each round: about three times cheaper
+    than :math:`n` cosines on a CPU, within 2e-5 of them in float32 at ``n = 64`` and 1e-4 at ``n = 512``
+    (the float32 cosine of :math:`64\pi\tau` is itself only good to about 1e-5).
+    """
+    theta = math.pi * tau.detach().reshape(-1)
+    n = int(embedding_dim)
+    c = torch.empty(n, theta.numel(), dtype=theta.dtype, device=theta.device)
+    s = torch.empty_like(c)
+    torch.cos(theta, out=c[0])
+    torch.sin(theta, out=s[0])
+    m = 1  # rows 0..m-1 hold the frequencies 1..m
+    while m < n:
+        k = min(m, n - m)
+        cm, sm, cj, sj = c[m - 1], s[m - 1], c[:k], s[:k]
+        torch.mul(cj, cm, out=c[m : m + k]).addcmul_(sj, sm, value=-1.0)
+        if m + k < n:
+            torch.mul(cj, sm, out=s[m : m + k]).addcmul_(sj, cm)
+        m += k
+    return c
 
 
 def cosine_features(tau: torch.Tensor, embedding_dim: int) -> torch.Tensor:
-    r""":math:`\cos(\pi i \tau)` for :math:`i = 1..n`: ``tau`` ``[...]`` to ``[..., n]``."""
-    freqs = math.pi * torch.arange(1, embedding_dim + 1, device=tau.device, dtype=tau.dtype)
-    return torch.cos(tau.unsqueeze(-1) * freqs)
+    r""":math:`\cos(\pi i \tau)` for :math:`i = 1..n`: ``tau`` ``[...]`` to ``[..., n]`` (see :func:`cosine_table`)."""
+    if tau.requires_grad:  # the table is built in place; keep a differentiable path for gradients in tau
+        freqs = math.pi * torch.arange(1, embedding_dim + 1, device=tau.device, dtype=tau.dtype)
+        return torch.cos(tau.unsqueeze(-1) * freqs)
+    return cosine_table(tau, embedding_dim).T.reshape(*tau.shape, embedding_dim)
 
 
 class CosineQuantileEmbedding(nn.Module):
@@ -116,23 +145,34 @@ class QuantileCostNetwork(nn.Module):
         trunk_fn, trunk_paths = _compile(self.trunk, prefix + ("trunk",))
         head_fn, head_paths = _compile(self.head, prefix + ("head",))
         emb = prefix + ("embedding", "linear")
+        head_layers = list(self.head.children())
+        linear_head = len(head_layers) == 1 and isinstance(head_layers[0], nn.Linear) and head_layers[0].bias is not None
         return QuantileNetworkParts(
             trunk_fn, trunk_paths, [emb + ("weight",), emb + ("bias",)], head_fn, head_paths,
-            self.embedding.embedding_dim, EMBEDDING_ACTIVATIONS[self.embedding.activation],
+            self.embedding.embedding_dim, self.embedding.activation, linear_head,
         )
 
 
 class QuantileNetworkParts:
-    """The compiled pieces of a :class:`QuantileCostNetwork` (see :mod:`torchrl_safe.modules.functional`).
+    r"""The compiled pieces of a :class:`QuantileCostNetwork` (see :mod:`torchrl_safe.modules.functional`).
 
-    ``params(td)`` returns ``(trunk, embedding, head)`` parameter lists.
+    ``params(td)`` returns ``(trunk, embedding, head)`` parameter lists. The maths is the
+    module's; two things make it cheaper on a CPU:
+
+    * the embedding is one product of the :func:`cosine_table` with the weight, activated in place;
+    * with a linear head (``head_hidden_sizes=[]``, the default) the product and the head fold into
+      one batched matrix product, :math:`C^{\tau_i}_m = \sum_k \psi_k(\tau_i)\,\phi_k W_{mk} + b_m`,
+      so the ``[*B, N, H]`` product :math:`\phi\odot\psi` is never stored.
     """
 
-    def __init__(self, trunk_fn, trunk_paths, emb_paths, head_fn, head_paths, embedding_dim, embedding_act):
+    def __init__(self, trunk_fn, trunk_paths, emb_paths, head_fn, head_paths, embedding_dim, embedding_activation,
+                 linear_head: bool = False):
         self.trunk_fn, self.head_fn = trunk_fn, head_fn
         self.trunk_paths, self.emb_paths, self.head_paths = list(trunk_paths), list(emb_paths), list(head_paths)
         self.embedding_dim = embedding_dim
-        self.embedding_act = embedding_act
+        self.embedding_act = EMBEDDING_ACTIVATIONS[embedding_activation]
+        self.embedding_act_ = _IN_PLACE_ACTIVATIONS[embedding_activation]
+        self.linear_head = linear_head
         self._all_paths = self.trunk_paths + self.emb_paths + self.head_paths
         self._cache: dict = {}
 
@@ -148,13 +188,27 @@ class QuantileNetworkParts:
         return self.trunk_fn(plist[0], torch.cat([observation, action], -1))
 
     def embed(self, plist, tau):
+        r""":math:`\psi(\tau)`: ``tau`` ``[*S, N]`` to ``[*S, N, H]``."""
         weight, bias = plist[1]
-        return self.embedding_act(ensemble_linear(cosine_features(tau, self.embedding_dim), weight, bias))
+        if tau.requires_grad:
+            return self.embedding_act(ensemble_linear(cosine_features(tau, self.embedding_dim), weight, bias))
+        pre = torch.addmm(bias, cosine_table(tau, self.embedding_dim).T, weight.T)
+        return self.embedding_act_(pre).view(*tau.shape, -1)
 
     def quantiles(self, plist, features, tau, embedding=None):
+        r""":math:`C^\tau` ``[*B, N, M]`` from :math:`\phi` ``[*B, H]`` and ``tau`` ``[*B, N]`` (or
+        ``[1, ..., N]``: one set of fractions for every row); ``embedding`` reuses a :meth:`embed`."""
         if embedding is None:
             embedding = self.embed(plist, tau)
-        return self.head_fn(plist[2], features.unsqueeze(-2) * embedding)
+        if not self.linear_head:
+            return self.head_fn(plist[2], features.unsqueeze(-2) * embedding)
+        weight, bias = plist[2]  # [M, H], [M]
+        folded = features.unsqueeze(-1) * weight.T  # [*B, H, M]: phi_k W_mk
+        if embedding.ndim > 2 and all(d == 1 for d in embedding.shape[:-2]) and features.shape[:-1].numel() > 1:
+            # one set of fractions for all rows: [*B, M, H] @ [H, N] -> [*B, M, N]
+            shared = embedding.reshape(embedding.shape[-2:])
+            return (folded.transpose(-1, -2) @ shared.T).transpose(-1, -2) + bias
+        return embedding @ folded + bias
 
 
 def build_quantile_cost_critic(

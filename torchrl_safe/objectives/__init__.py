@@ -12,6 +12,7 @@ from torchrl_safe.objectives.cem import (
 from torchrl_safe.objectives.cost_critic import CostCriticLoss, ExpectedCostLoss
 from torchrl_safe.objectives.distillation import DistillationLoss
 from torchrl_safe.objectives.gaussian_cost_critic import GaussianCostLoss
+from torchrl_safe.objectives.soft_update import FusedSoftUpdate
 from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss, huber_quantile_loss
 from torchrl_safe.objectives.wcsac import SACLagLoss, WCSACLoss
 
@@ -23,6 +24,7 @@ __all__ = [
     "CostCriticLoss",
     "DistillationLoss",
     "ExpectedCostLoss",
+    "FusedSoftUpdate",
     "GaussianCostLoss",
     "KNNTrustRegion",
     "MEPOLLoss",

@@ -38,6 +38,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
+from torch import nn
 
 from torchrl_safe.modules.quantile_network import QuantileCostNetwork
 from torchrl_safe.modules.risk import _check_alpha
@@ -198,19 +199,35 @@ class QuantileCostLoss(CostCriticLoss):
             cost = self._cost(tensordict).unsqueeze(-2)  # [*B, 1, M]
             not_done = self._not_done(tensordict).unsqueeze(-2)
             target = cost + self.gamma * not_done * next_z  # [*B, N', M]
-        rho = target.unsqueeze(-3) - z.unsqueeze(-2)  # [*B, N, N', M]: T_j - Z_i
-        tau_i = tau.unsqueeze(-1).unsqueeze(-1)  # [*B, N, 1, 1]
-        if self.fractions == "uniform":
-            per = huber_quantile_loss(rho, tau_i, self.kappa, normalise=True).mean(-2).sum(-2)
-        else:
-            w = target_weight.unsqueeze(-2).unsqueeze(-1)  # [*B, 1, N', 1]
-            per = (huber_quantile_loss(rho, tau_i, self.kappa, normalise=False) * w).sum(-2).mean(-2)
+        per = self._quantile_loss(z, target, tau, target_weight)  # [*B, M]
         loss = weighted_mean(per.sum(-1, keepdim=True), self._sample_weight(tensordict))
         out = TensorDict(
             {"loss_cost": loss, "cost_value": z.detach().mean(), "cost_target": target.mean()},
             [],
         )
         return out, p, features
+
+    def _quantile_loss(self, z, target, tau, target_weight) -> torch.Tensor:
+        r"""Eq 4.3 per row and constraint, ``[*B, M]``, from ``z`` ``[*B, N, M]`` and ``target`` ``[*B, N', M]``.
+
+        :func:`huber_quantile_loss` of :math:`\varrho_{ij} = T_j - Z_i` with the Huber part in one
+        fused kernel and the fraction weights (with the :math:`1/N'` or :math:`w'_j/N` average
+        and the :math:`1/\kappa` folded in) chosen by the sign of :math:`\varrho_{ij}`.
+        """
+        shape = z.shape[:-2] + (z.shape[-2], target.shape[-2], z.shape[-1])
+        zi, tj = z.unsqueeze(-2).expand(shape), target.unsqueeze(-3).expand(shape)
+        if self.kappa > 0:
+            elementwise = nn.functional.huber_loss(zi, tj, reduction="none", delta=self.kappa)
+        else:
+            elementwise = nn.functional.l1_loss(zi, tj, reduction="none")
+        tau_i = tau.unsqueeze(-1).unsqueeze(-1)  # [*B, N, 1, 1]
+        if self.fractions == "uniform":
+            scale = 1.0 / (self.num_target_quantiles * (self.kappa if self.kappa > 0 else 1.0))
+            weight = torch.where(tj < zi.detach(), (1.0 - tau_i) * scale, tau_i * scale)
+        else:
+            weight = torch.where(tj < zi.detach(), 1.0 - tau_i, tau_i)
+            weight = weight * (target_weight / self.num_quantiles).unsqueeze(-2).unsqueeze(-1)
+        return (weight * elementwise).sum((-3, -2))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._loss(tensordict)[0]

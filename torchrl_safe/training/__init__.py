@@ -15,6 +15,7 @@ from torchrl_safe.training.config import ConfigError, validate_schedule, validat
 from torchrl_safe.training.evaluate import build_eval_env, evaluate_policy
 from torchrl_safe.training.off_policy import OffPolicyTrainer, Schedule, sum_losses
 from torchrl_safe.training.run_log import RunLogger
+from torchrl_safe.training.runtime import configure_cpu, keep_freed_memory
 
 __all__ = [
     "Checkpointer",
@@ -30,8 +31,10 @@ __all__ = [
     "build_optimizer",
     "build_replay",
     "build_target_updater",
+    "configure_cpu",
     "episode_cost_limit",
     "evaluate_policy",
+    "keep_freed_memory",
     "sum_losses",
     "validate_schedule",
     "validate_wcsac_config",

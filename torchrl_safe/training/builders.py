@@ -10,12 +10,12 @@ import torch
 from omegaconf import OmegaConf
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import SACLoss
 
 from torchrl_safe.conventions import discounted_cost_limit
 from torchrl_safe.envs import make_env
 from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
-from torchrl_safe.objectives import WCSACLoss
+from torchrl_safe.objectives import FusedSoftUpdate, WCSACLoss
 from torchrl_safe.objectives.builders import make_cost_critic
 from torchrl_safe.transforms import EpisodeCost
 
@@ -130,13 +130,20 @@ def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
 
 
 def build_optimizer(loss: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
-    """One Adam over every loss parameter (the safety weight in its own, faster, group)."""
+    """One Adam over every loss parameter (the safety weight in its own, faster, group).
+
+    The fused Adam kernel (one call for all parameters, the same update as the default
+    implementation) when every parameter is a floating-point CPU or CUDA tensor.
+    """
     groups = loss.param_groups(lr) if hasattr(loss, "param_groups") else [{"params": list(loss.parameters())}]
-    return torch.optim.Adam(groups, lr=lr)
+    params = [p for g in groups for p in g["params"]]
+    fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(groups, lr=lr, fused=fused or None)
 
 
-def build_target_updater(loss, tau: float) -> SoftUpdate:
-    return SoftUpdate(loss, tau=tau)
+def build_target_updater(loss, tau: float) -> FusedSoftUpdate:
+    """Polyak averaging of every ``target_*_params`` of ``loss`` (torchrl's ``SoftUpdate``, fused)."""
+    return FusedSoftUpdate(loss, tau=tau)
 
 
 def build_replay(buffer_size: int, batch_size: int) -> TensorDictReplayBuffer:

@@ -56,8 +56,10 @@ def require_number(cfg, key: str, low=None, high=None, low_open=False, integer=F
 
 
 def validate_schedule(cfg: Any) -> None:
-    """Checks shared by every off-policy recipe (``total_frames`` and ``schedule.*``)."""
+    """Checks shared by every off-policy recipe (``total_frames``, ``threads`` and ``schedule.*``)."""
     total = require_number(cfg, "total_frames", low=1, integer=True)
+    if "threads" in cfg:
+        require_number(cfg, "threads", low=1, integer=True)
     fpb = require_number(cfg, "schedule.frames_per_batch", low=1, integer=True)
     require_number(cfg, "schedule.updates_per_batch", low=0, integer=True)
     batch = require_number(cfg, "schedule.batch_size", low=1, integer=True)
