@@ -33,7 +33,12 @@ from torchrl.modules import MLP, ValueOperator  # noqa: E402
 from torchrl_safe.envs import available_envs, make_env  # noqa: E402
 from torchrl_safe.estimators import KNNEntropyEstimator  # noqa: E402
 from torchrl_safe.exploration import CEMTrainer, coverage, density_view, plot_state_density  # noqa: E402
-from torchrl_safe.modules import GAUSSIAN_POLICY_KIND, build_gaussian_actor, save_policy  # noqa: E402
+from torchrl_safe.modules import (  # noqa: E402
+    GAUSSIAN_POLICY_KIND,
+    build_gaussian_actor,
+    collection_policy,
+    save_policy,
+)
 from torchrl_safe.objectives import TABLE_6_1, CEMLoss, KNNTrustRegion, MEPOLLoss, mean_episode_cost  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     Checkpointer,
@@ -249,7 +254,7 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
         return evaluate_exploration(cfg, actor, eval_seed[0])
 
     trainer = OffPolicyTrainer(
-        make_env=make, policy=actor, loss=loss, optimizer=build_optimizer(loss, algo["lr"]),
+        make_env=make, policy=collection_policy(actor), loss=loss, optimizer=build_optimizer(loss, algo["lr"]),
         target_updater=build_target_updater(loss, algo["tau"]),
         replay=build_replay(cfg["schedule"]["buffer_size"], cfg["schedule"]["batch_size"]),
         schedule=schedule, run_dir=str(run_dir), seed=cfg["seed"],

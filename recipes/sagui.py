@@ -40,7 +40,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from torchrl_safe.collectors import MODES, GuideStudentPolicy, MixtureReplay, add_switch_state  # noqa: E402
 from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table, plot_training_curves, run_episodes  # noqa: E402
-from torchrl_safe.modules import build_state_action_critic, load_policy, save_policy  # noqa: E402
+from torchrl_safe.modules import (  # noqa: E402
+    build_state_action_critic,
+    collection_policy,
+    load_policy,
+    save_policy,
+)
 from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
 from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
@@ -204,7 +209,7 @@ def train_guide(cfg, run_dir: Path) -> Path:
                          reward_transforms=first())
     trainer = OffPolicyTrainer(
         make_env=lambda seed: build_env(cfg.env, seed, num_envs, name=name, reward_transforms=first()),
-        policy=actor,
+        policy=collection_policy(actor),
         loss=loss,
         optimizer=build_optimizer(loss, cfg.algo.lr),
         target_updater=build_target_updater(loss, cfg.algo.tau),

@@ -22,7 +22,7 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from torchrl_safe.modules import save_policy  # noqa: E402
+from torchrl_safe.modules import collection_policy, save_policy  # noqa: E402
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
@@ -71,7 +71,7 @@ def main(cfg: DictConfig) -> dict:
     # 3. Train: collect, store, update, log, evaluate and checkpoint (resumable).
     trainer = OffPolicyTrainer(
         make_env=lambda seed: build_env(cfg.env, seed=seed),
-        policy=actor,
+        policy=collection_policy(actor),  # samples like the actor, without its distribution bookkeeping
         loss=loss,
         optimizer=optimizer,
         target_updater=target_updater,

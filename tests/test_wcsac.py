@@ -202,3 +202,35 @@ def test_fused_updates_equal_the_stock_optimizer_and_soft_update():
     assert a.keys() == b.keys()
     for key in a:
         assert torch.allclose(a[key].float(), b[key].float(), atol=1e-5), key
+
+
+def test_collection_sampler_draws_like_the_actor_and_follows_its_updates():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_safe.modules import TanhNormalSampler, collection_policy
+
+    torch.manual_seed(0)
+    actor = build_tanh_normal_actor(3, 2, torch.tensor([0.0, -2.0]), torch.tensor([1.0, 2.0]), (16, 16))
+    sampler = collection_policy(actor)
+    assert isinstance(sampler, TanhNormalSampler) and sampler.out_keys == ["action"]
+    obs = TensorDict({"observation": torch.randn(1, 3).expand(20000, 3)}, [20000])
+    with set_exploration_type(ExplorationType.RANDOM):
+        ref = actor(obs.copy())["action"].detach()
+        out = sampler(obs.copy())
+    assert set(out.keys()) == {"observation", "action"}
+    a = out["action"]
+    assert (a[:, 0] >= 0).all() and (a[:, 0] <= 1).all() and (a[:, 1].abs() <= 2).all()
+    for q in (0.1, 0.5, 0.9):
+        assert torch.allclose(a.quantile(q, dim=0), ref.quantile(q, dim=0), atol=0.05), q
+    with torch.no_grad():  # an optimizer step on the actor reaches the sampler
+        for p in actor.parameters():
+            p.add_(0.5)
+    with set_exploration_type(ExplorationType.RANDOM):
+        moved_ref = actor(obs.copy())["action"].detach()
+        moved = sampler(obs.copy())["action"]
+    assert torch.allclose(moved.median(0).values, moved_ref.median(0).values, atol=0.05)
+    assert not torch.allclose(moved.median(0).values, a.median(0).values, atol=0.05)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):  # other modes: the actor itself
+        one = TensorDict({"observation": torch.randn(4, 3)}, [4])
+        assert torch.equal(sampler(one.copy())["action"], actor(one.copy())["action"])
+    assert collection_policy(qnet := build_state_action_critic(3, 2, (8,))) is qnet

@@ -16,6 +16,7 @@ from torchrl_safe.modules.quantile_network import (
     QuantileCostNetwork,
     build_quantile_cost_critic,
 )
+from torchrl_safe.modules.sampling_policy import TanhNormalSampler, collection_policy
 from torchrl_safe.modules.risk import (
     GaussianCVaR,
     QuantileCVaR,
@@ -33,11 +34,13 @@ __all__ = [
     "GaussianCostNetwork",
     "QuantileCVaR",
     "QuantileCostNetwork",
+    "TanhNormalSampler",
     "build_gaussian_actor",
     "build_gaussian_cost_critic",
     "build_quantile_cost_critic",
     "build_state_action_critic",
     "build_tanh_normal_actor",
+    "collection_policy",
     "cvar_fractions",
     "gaussian_cvar",
     "gaussian_cvar_coefficient",

@@ -17,6 +17,7 @@ Anything not recognised returns ``None``: the caller keeps the generic TensorDic
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Sequence
 
 import torch
@@ -24,6 +25,8 @@ from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 
 Fn = Callable[..., torch.Tensor]
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+_LOG_2 = math.log(2.0)
 
 
 def ensemble_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -146,8 +149,8 @@ def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor, low: torch.Tenso
     u = loc + scale * eps
     half = (high - low) / 2
     action = torch.tanh(u) * half + (high + low) / 2
-    log_normal = -0.5 * eps.pow(2) - scale.log() - 0.5 * torch.log(torch.tensor(2 * torch.pi, dtype=loc.dtype))
-    log_det = 2.0 * (torch.log(torch.tensor(2.0, dtype=loc.dtype)) - u - nn.functional.softplus(-2.0 * u)) + half.log()
+    log_normal = -0.5 * eps.pow(2) - scale.log() - _HALF_LOG_2PI
+    log_det = 2.0 * (_LOG_2 - u - nn.functional.softplus(-2.0 * u)) + half.log()
     log_prob = (log_normal - log_det).sum(-1, keepdim=True)
     return action, log_prob
 
