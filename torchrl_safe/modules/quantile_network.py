@@ -190,7 +190,7 @@ class QuantileNetworkParts:
     def embed(self, plist, tau):
         r""":math:`\psi(\tau)`: ``tau`` ``[*S, N]`` to ``[*S, N, H]``."""
         weight, bias = plist[1]
-        if tau.requires_grad:
+        if tau.requires_grad or weight.ndim != 2:  # differentiable in tau, or an ensemble of critics
             return self.embedding_act(ensemble_linear(cosine_features(tau, self.embedding_dim), weight, bias))
         pre = torch.addmm(bias, cosine_table(tau, self.embedding_dim).T, weight.T)
         return self.embedding_act_(pre).view(*tau.shape, -1)
