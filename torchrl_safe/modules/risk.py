@@ -18,6 +18,7 @@ so :math:`\alpha = 1` gives the mean and :math:`\alpha \to 0` the worst case.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable, Sequence
 
@@ -32,6 +33,7 @@ def _check_alpha(alpha: float) -> float:
     return alpha
 
 
+@functools.lru_cache(maxsize=64)
 def gaussian_cvar_coefficient(alpha: float) -> float:
     r""":math:`\alpha^{-1}\phi(\Phi^{-1}(\alpha))`, the number of standard deviations the CVaR lies above the mean.
 
