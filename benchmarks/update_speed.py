@@ -9,7 +9,8 @@ fused Adam groups, ``torch._foreach_lerp_`` for Polyak averaging).
 
 Configurations and implementations are measured interleaved, ``--repeats`` times, and the
 table shows medians. Targets: ours / twin >= 0.9 for each algorithm; the IQN step at most
-1.3x the GS step.
+1.3x the GS step. WCSAC-IQN is the recipes' critic (one fraction draw per update); IQN-per-row
+draws fresh fractions for every batch row, as the published code does.
 
     PYTHONPATH=. python benchmarks/update_speed.py [--repeats 7] [--updates 40]
 
@@ -269,8 +270,10 @@ def make_batch(batch_size, obs_dim, act_dim, seed=0):
 CONFIGS = {
     "SAC-Lag": dict(critic="expected", alpha=1.0, safety_lr_multiplier=1.0),
     "WCSAC-GS": dict(critic="gaussian", alpha=0.5, safety_lr_multiplier=50.0),
-    "WCSAC-IQN": dict(critic="iqn", alpha=0.5, safety_lr_multiplier=20.0),
-    "IQN-shared": dict(critic="iqn", alpha=0.5, safety_lr_multiplier=20.0, share_fractions=True),
+    # the recipes' IQN critic: one fraction draw per update (conf/critic/iqn.yaml)
+    "WCSAC-IQN": dict(critic="iqn", alpha=0.5, safety_lr_multiplier=20.0, share_fractions=True),
+    # the published code's draw: fresh fractions for every batch row
+    "IQN-per-row": dict(critic="iqn", alpha=0.5, safety_lr_multiplier=20.0, share_fractions=False),
 }
 
 
@@ -319,7 +322,7 @@ def main():
         ratio = ours / twin
         print(f"{name:<11} {ours:>11.1f} {twin:>11.1f} {ratio:>10.2f} {'ok' if ratio >= 0.9 else 'MISS':>7}")
     step = {k: 1.0 / v for k, v in med.items()}
-    for iqn in ("WCSAC-IQN", "IQN-shared"):
+    for iqn in ("WCSAC-IQN", "IQN-per-row"):
         ours = step[(iqn, "ours")] / step[("WCSAC-GS", "ours")]
         twin = step[(iqn, "twin")] / step[("WCSAC-GS", "twin")]
         print(f"{iqn} step / GS step: ours {ours:.2f} ({'ok' if ours <= 1.3 else 'MISS'}, target <= 1.3), twin {twin:.2f}")

@@ -13,4 +13,8 @@ critic:
   head_hidden_sizes: []        # layers after the product phi(s,a) * psi(tau)
   embedding_activation: relu   # relu (IQN) | sigmoid (published)
   quantile_floor: null         # published: 1.0e-8
-  share_fractions: false       # true: one fraction draw per update for the whole batch (faster)
+  # One draw of the N, N' and K fractions per update, used by every batch row: the same unbiased
+  # estimates of eq 4.3-4.4 at about half the step cost. false: a fresh draw per batch row, as the
+  # published code and IQN do (about 2x the Gaussian step). On Spy-Bimodal at alpha = 0.1 both met
+  # CVaR_0.1 <= 15 in every seed (benchmarks/results/spy_risk.md).
+  share_fractions: true

@@ -24,11 +24,14 @@ loss is :math:`\frac1N\sum_i\sum_j w'_j |\hat\tau_i - \mathbb 1\{\varrho_{ij}<0\
 mapped right end-points. ``quantile_floor`` clips the target and CVaR quantiles from below
 (the published code uses 1e-8; costs are non-negative).
 
-Fractions are drawn independently for every batch row by default (as in IQN).
-``share_fractions=True`` draws one set per update and uses it for every row: the loss and
-:math:`\Gamma` stay unbiased estimates of eq 4.3-4.4, and the fraction embedding is then
-computed for ``N`` fractions instead of ``B·N``, which makes the critic several times cheaper.
-Within one update the buffer and the policy :math:`\Gamma` share their tail fractions.
+Fractions are drawn independently for every batch row by default (as in IQN and the published
+code). ``share_fractions=True`` draws one set per update and uses it for every row: the loss and
+:math:`\Gamma` stay unbiased estimates of eq 4.3-4.4 (each row's fractions are still i.i.d.
+uniform), only their noise is shared across the batch, and the fraction embedding is computed for
+``N`` fractions instead of ``B·N``: with 2×256 networks the per-row embedding products are
+``B·N × n × H`` = 84 M multiply-adds each, three per update, which is why a per-row IQN step costs
+about twice a Gaussian one. The recipes' ``conf/critic/iqn.yaml`` shares them. Within one update
+the buffer and the policy :math:`\Gamma` share their tail fractions.
 
 With ``M`` constraints the network writes ``[*B, N, M]`` and the loss sums over constraints.
 """
