@@ -17,6 +17,12 @@ stopped and started again, and subsets can be run first::
     PYTHONPATH=. python benchmarks/spy_risk.py --variants spy_bimodal --critics iqn --alphas 0.1 --jobs 2
     PYTHONPATH=. python benchmarks/spy_risk.py --aggregate-only      # table + figures of what exists
 
+Every run uses the recipe's defaults unless overrides are given: the IQN critic draws one set of
+fractions per update (``critic.share_fractions=false`` gives the published per-row draw) and the
+Spy configs hold the buffer-averaged constraint to the state-averaged limit
+(``env.cost_limit_mode=initial`` gives the text's d̄). Put each variant of a setting in its own
+``--out`` directory: run directories are named by (variant, critic, alpha, seed) only.
+
 The dissertation's findings (section 4.3.1): at alpha = 1 both critics meet E[C] <= d on
 both variants; at alpha = 0.1 both meet CVaR_0.1 <= 25 on Unimodal; on Bimodal IQN meets
 CVaR_0.1 <= 15 and GS does not.
