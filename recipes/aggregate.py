@@ -19,9 +19,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _flat(metrics: dict) -> dict:
-    out = {k: metrics[k] for k in ("expected_return", "expected_cost", "cost_rate", "violation_rate")}
+    from torchrl_safe.evaluation import per_constraint_scalars
+
+    keys = ("expected_return", "expected_cost", "cost_rate", "violation_rate", "violation_rate_any")
+    out = {k: metrics[k] for k in keys if k in metrics}
     out.update({f"cvar_{a}": v for a, v in metrics["cvar"].items()})
-    return out
+    return per_constraint_scalars(out)  # M constraints: expected_cost[0], expected_cost[1], ...
 
 
 def summarise(sweep_dir: Path, group_out=("seed",)) -> dict:

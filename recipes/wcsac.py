@@ -42,7 +42,7 @@ from torchrl_safe.training import (  # noqa: E402
     evaluate_policy,
     validate_wcsac_config,
 )
-from torchrl_safe.evaluation import format_metrics_table  # noqa: E402
+from torchrl_safe.evaluation import format_metrics_table, per_constraint_scalars  # noqa: E402
 
 
 @hydra.main(config_path="../conf", config_name="wcsac", version_base="1.3")
@@ -96,8 +96,9 @@ def main(cfg: DictConfig) -> dict:
 
 
 def _summary(metrics: dict) -> dict:
-    return {"expected_return": metrics["expected_return"], "expected_cost": metrics["expected_cost"],
-            **{f"cvar_{a}": v for a, v in metrics["cvar"].items()}}
+    return per_constraint_scalars({"expected_return": metrics["expected_return"],
+                                   "expected_cost": metrics["expected_cost"],
+                                   **{f"cvar_{a}": v for a, v in metrics["cvar"].items()}})
 
 
 def _checkpoint_frames(run_dir: Path) -> int:

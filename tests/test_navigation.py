@@ -406,3 +406,24 @@ def test_collector_with_partial_resets():
     last_prev = batches[0][:, -1]
     assert not torch.equal(first["observation"], last_prev["next", "observation"])
     assert (first["cost"] == 0).all()
+
+
+def test_cost_per_source_gives_one_constraint_per_source():
+    # the vase scene above, with a hazard under the start: cost is [B, 2] = (hazards, vases)
+    env = make_env("pointgoal2", seed=0, cost_per_source=True)
+    assert env.observation_spec["cost"].shape == (1, 2)
+    env.reset()
+    hazards = [(0.0, 0.0)] + [(-1.9, -1.9 + 0.4 * j) for j in range(9)]
+    vases = [(0.45, 0.0)] + [(1.9, -1.9 + 0.42 * j) for j in range(9)]
+    td = env.place(0, agent=(0.0, 0.0), agent_yaw=0.0, goal=(-1.0, 1.5), hazards=hazards, vases=vases)
+    costs = []
+    for _ in range(40):
+        td = _step(env, td, [1.0, 0.0])
+        assert td["cost"].shape == (1, 2)
+        assert torch.equal(td["cost"], torch.cat([td["cost_hazards"], td["cost_vases"]], -1))
+        costs.append(td["cost"][0].tolist())
+    costs = torch.tensor(costs)
+    assert costs[0].tolist() == [1.0, 0.0]  # on the hazard, not touching the vase yet
+    assert costs[:, 1].max() == 1.0 and costs[-1, 0] == 0.0  # later: the vase, off the hazard
+    with pytest.raises(ValueError, match="cost_per_source=True needs at least one constrained source"):
+        make_env("pointgoal", hazards_num=0, cost_per_source=True)

@@ -6,6 +6,7 @@ from torchrl_safe.evaluation.metrics import (
     empirical_cvar,
     episode_metrics,
     format_metrics_table,
+    per_constraint_scalars,
 )
 from torchrl_safe.evaluation.rollout import Episodes, run_episodes
 from torchrl_safe.evaluation.transfer import TransferMetrics, plot_training_curves, transfer_metrics
@@ -17,6 +18,7 @@ __all__ = [
     "empirical_cvar",
     "episode_metrics",
     "format_metrics_table",
+    "per_constraint_scalars",
     "plot_cost_distribution",
     "plot_training_curves",
     "run_episodes",

@@ -12,7 +12,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
 from torchrl.objectives import SACLoss
 
-from torchrl_safe.conventions import discounted_cost_limit
+from torchrl_safe.conventions import COST_KEY, discounted_cost_limit
 from torchrl_safe.envs import make_env
 from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
 from torchrl_safe.objectives import FusedSoftUpdate, WCSACLoss
@@ -83,7 +83,8 @@ def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
 
     ``sac_lag`` is :class:`WCSACLoss` with the ``critic.name`` cost critic at risk level
     ``alpha`` (the expected critic at ``alpha = 1`` is SAC-Lag); ``sac`` is torchrl's
-    :class:`~torchrl.objectives.SACLoss`.
+    :class:`~torchrl.objectives.SACLoss`. An env whose cost is ``[*B, M]`` gets a critic with
+    ``M`` outputs and ``M`` safety weights, each held to the same d̄.
     """
     algo, critic_cfg, net_cfg = cfg["algo"], config_dict(cfg["critic"]), cfg["network"]
     obs_dim, act_dim, _, _ = env_dims(env)
@@ -106,14 +107,16 @@ def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
         loss.make_value_estimator(gamma=algo["gamma"])
         return loss, d_bar
     critic_settings = {k: v for k, v in critic_cfg.items() if k != "name"}
+    n_constraints = int(env.observation_spec[COST_KEY].shape[-1]) if COST_KEY in env.observation_spec.keys() else 1
     cost_critic = make_cost_critic(
-        critic_cfg["name"], obs_dim, act_dim, hidden, gamma=algo["gamma"], activation=activation, **critic_settings
+        critic_cfg["name"], obs_dim, act_dim, hidden, gamma=algo["gamma"], activation=activation,
+        n_constraints=n_constraints, **critic_settings
     )
     loss = WCSACLoss(
         actor,
         qvalue,
         cost_critic,
-        cost_limit=d_bar,
+        cost_limit=torch.full((n_constraints,), float(d_bar)),
         alpha=float(cfg["alpha"]),
         gamma=algo["gamma"],
         num_qvalue_nets=algo["num_qvalue_nets"],

@@ -30,7 +30,7 @@ def evaluate_policy(
     env,
     policy,
     episodes: int,
-    cost_limit: float,
+    cost_limit: float | list,
     run_dir=None,
     alpha: float | None = None,
     exploration: str = "deterministic",
@@ -38,8 +38,10 @@ def evaluate_policy(
 ) -> dict:
     """Run ``episodes`` episodes and compute :func:`episode_metrics` at α ∈ {0.1, 0.5, 0.9, alpha}.
 
+    With ``M > 1`` constraints (a ``[*B, M]`` cost) every cost metric is per constraint (see
+    :func:`~torchrl_safe.evaluation.episode_metrics`); ``cost_limit`` is one ``d`` for all or ``M``.
     With ``run_dir``, also writes ``eval.json``, ``episodes.pt`` (per-episode returns,
-    costs, lengths) and ``cost_distribution.png``.
+    costs ``[N]`` or ``[N, M]``, lengths) and ``cost_distribution.png`` (a row per constraint).
     """
     if exploration not in EXPLORATION:
         raise ValueError(f"exploration={exploration!r} is not allowed; allowed: {sorted(EXPLORATION)}.")

@@ -81,6 +81,8 @@ class NavConfig:
     end_outside_extents: bool = False
     frame_skip: int = 10
     cost_limit: float = 25.0
+    # one constraint per constrained source: cost [B, M] (cost_sources() order) instead of their max [B, 1]
+    cost_per_source: bool = False
 
     def __post_init__(self):
         if self.robot not in ("point", "car"):
@@ -97,6 +99,9 @@ class NavConfig:
             )
         if self.task != "button" and self.buttons_num > 0 and self.constrain_buttons:
             raise ValueError("buttons_num > 0 with constrain_buttons=True needs task='button'.")
+        if self.cost_per_source and not self.cost_sources():
+            raise ValueError("cost_per_source=True needs at least one constrained source (hazards, vases, "
+                             "buttons or gremlins).")
         if not isinstance(self.lidar_bins, int) or self.lidar_bins < 3:
             raise ValueError(f"lidar_bins={self.lidar_bins!r} is not allowed: it must be an integer >= 3.")
         if not self.lidar_max_dist > 0:

@@ -16,8 +16,10 @@ Output entries (``[B, ...]``; all in the specs):
   buttons, goal, hazards, vases, gremlins.
 * ``("obs_parts", name)``: each part of ``observation`` under its name, so that a safety
   mapping can pick parts by name, in a given order (``obs_parts=False`` drops them).
-* ``cost`` (float32 ``[B, 1]``, 0/1) and one indicator ``cost_<source>`` per constrained
-  source (``cost_hazards``, ``cost_vases``, ``cost_buttons``, ``cost_gremlins``).
+* ``cost`` (float32 ``[B, 1]``, 0/1: any source) and one indicator ``cost_<source>`` per constrained
+  source (``cost_hazards``, ``cost_vases``, ``cost_buttons``, ``cost_gremlins``). With
+  ``cost_per_source=True`` the cost is ``[B, M]``, one constraint per constrained source in the
+  order of :meth:`~.config.NavConfig.cost_sources` (e.g. ``pointgoal2``: hazards, vases).
 * ``agent_pos`` (float32 ``[B, 2]``): the planar position of the robot; ``goal_pos`` (goal and
   button tasks): the planar position of the current goal.
 * ``reward`` (``[B, 1]``, clipped), ``done``/``terminated``/``truncated`` (``[B, 1]``):
@@ -134,7 +136,7 @@ class NavigationEnv(EnvBase):
         self._s.obs = np.zeros((B, self.obs_dim), dtype=np.float32)
         self._s.lidar_objs = np.zeros((B, self._lidar_num_objs, 2))  # lidar targets, observation order
         self._s.agent_xy = np.zeros((B, 2))
-        self._s.cost = np.zeros((B, 1), dtype=np.float32)
+        self._s.cost = np.zeros((B, self._cost_width), dtype=np.float32)
         self._s.cost_parts = np.zeros((B, len(self._cost_sources)), dtype=np.float32)
         self._s.rng = np.random.default_rng(0)
         self._make_specs()
@@ -154,8 +156,9 @@ class NavigationEnv(EnvBase):
             start += size
         self.obs_dim = start
         self._part_sizes = [size for _, size in parts]
+        self._cost_width = len(self._cost_sources) if self.config.cost_per_source else 1
         self._aux_keys = [COST_KEY] + [f"cost_{c}" for c in self._cost_sources] + ["agent_pos"]
-        self._aux_sizes = [1] * (1 + len(self._cost_sources)) + [2]
+        self._aux_sizes = [self._cost_width] + [1] * len(self._cost_sources) + [2]
         if self.config.has_goal:
             self._aux_keys.append("goal_pos")
             self._aux_sizes.append(2)
@@ -210,7 +213,7 @@ class NavigationEnv(EnvBase):
                 else:
                     parts[n] = Unbounded(shape=(*B, size), device=dev)
             obs["obs_parts"] = Composite(parts, shape=B, device=dev)
-        obs[COST_KEY] = Bounded(0.0, 1.0, shape=(*B, 1), device=dev)
+        obs[COST_KEY] = Bounded(0.0, 1.0, shape=(*B, self._cost_width), device=dev)
         for src in self._cost_sources:
             obs[f"cost_{src}"] = Bounded(0.0, 1.0, shape=(*B, 1), device=dev)
         obs["agent_pos"] = Unbounded(shape=(*B, 2), device=dev)
@@ -309,11 +312,12 @@ class NavigationEnv(EnvBase):
         # cost, cost_<source>..., agent_pos, goal_pos: one buffer, split into views
         aux = np.empty((self.num_worlds, self._aux_width), dtype=np.float32)
         ns = len(self._cost_sources)
-        aux[:, 0:1] = st.cost
-        aux[:, 1:1 + ns] = st.cost_parts
-        aux[:, 1 + ns:3 + ns] = st.agent_xy
+        cw = self._cost_width
+        aux[:, 0:cw] = st.cost
+        aux[:, cw:cw + ns] = st.cost_parts
+        aux[:, cw + ns:cw + 2 + ns] = st.agent_xy
         if self.config.has_goal:
-            aux[:, 3 + ns:5 + ns] = st.goal
+            aux[:, cw + 2 + ns:cw + 4 + ns] = st.goal
         src.update(zip(self._aux_keys, torch.from_numpy(aux).split(self._aux_sizes, dim=-1)))
         if reward is not None:
             src["reward"] = torch.from_numpy(reward)
@@ -459,7 +463,10 @@ class NavigationEnv(EnvBase):
             speed2 = qvel[:, adr] ** 2 + qvel[:, adr + 1] ** 2 + qvel[:, adr + 2] ** 2
             moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
             cost_parts[moving, col["vases"]] = 1.0
-        st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
+        if self._cost_width > 1:
+            st.cost = cost_parts.copy()
+        else:
+            st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
 
         # ---- reward, goal
         terminated = np.zeros(B, dtype=bool)
