@@ -31,9 +31,10 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, dispatch
 from torchrl.objectives import LossModule
-from torchrl.objectives.value.functional import generalized_advantage_estimate
+from torchrl.objectives.utils import ValueEstimators, default_value_kwargs
+from torchrl.objectives.value import GAE, TD0Estimator, TD1Estimator, TDLambdaEstimator, ValueEstimatorBase
 
 from torchrl_safe.estimators.knn import (
     FeatureSelector,
@@ -88,12 +89,25 @@ def mean_episode_cost(cost: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
     return out.squeeze(-1) if squeeze else out
 
 
+def _under_next(key: NestedKey, name: str) -> NestedKey:
+    """``("next", *rest)`` -> ``rest``: torchrl's value estimators read rewards and dones under ``"next"``."""
+    t = (key,) if isinstance(key, str) else tuple(key)
+    if len(t) < 2 or t[0] != "next":
+        raise ValueError(
+            f"CEMLoss: the {name} key {key!r} is not allowed: it must be an entry of the step's 'next' "
+            f"tensordict, such as ('next', {t[-1]!r}), where the value estimator reads it."
+        )
+    return t[1] if len(t) == 2 else t[1:]
+
+
 class CEMLoss(LossModule):
     r"""CEM's policy loss :math:`-\hat{\mathcal H} + \omega J_g` (eq 6.11-6.12), its cost critic and :math:`\omega`.
 
     Args:
-        actor: a probabilistic actor (e.g. :func:`~torchrl_safe.modules.build_gaussian_actor`)
-            whose ``get_dist`` gives :math:`\pi_\theta(\cdot|s)`.
+        actor: a probabilistic actor whose ``get_dist`` gives :math:`\pi_\theta(\cdot|s)`: the
+            library's :func:`~torchrl_safe.modules.build_gaussian_actor` or any torchrl
+            ``ProbabilisticActor`` (e.g. ``TanhNormal``). A distribution without an event
+            dimension has its per-dimension log-probs summed.
         cost_value_network: :math:`V^c(s)` writing ``cost_value`` (None disables the cost term:
             MEPOL).
         k: neighbours of the k-NN estimators (Table 6.1).
@@ -105,12 +119,41 @@ class CEMLoss(LossModule):
         gamma: the cost discount of :math:`\bar g` (0.99).
         lmbda: the GAE :math:`\lambda` of the cost advantages (0.95).
         normalize_advantage: standardise :math:`A^c` over the batch before use (False).
+        reduction: how the cost surrogate's per-step terms :math:`\omega\, r_n A^c_n` are
+            reduced into ``loss_cost``: ``"mean"`` (default: eq 6.12, and what
+            :class:`KNNTrustRegion` needs), ``"sum"`` or ``"none"`` (``[n_traj, T]``).
+            ``loss_entropy`` is one estimate over the whole batch (the k-NN graph couples all
+            particles), so it is a scalar under every reduction.
+
+    The batch (Algorithm 7) is ``[n_traj, T]``, time last, and no other shape: the k-NN graph
+    is built over all ``n_traj * T`` next-states of the batch and the importance weights are
+    cumulative products along each trajectory, so a flat ``[N]`` batch or extra leading dims
+    would change the estimator, not just its layout. ``env.rollout(T)`` in an env of batch size
+    ``[n_traj]`` gives that shape (a ``Collector`` batch ``[n_envs, T]`` too).
 
     Keys (``set_keys``): ``action``, ``sample_log_prob`` (the behaviour log-prob, which
-    :meth:`prepare` writes with the collecting actor), ``particle`` (the next-state entry the estimators see,
-    ``("next", "observation")``), ``cost``, ``done``, ``terminated``, ``cost_value``,
-    ``cost_advantage``, ``cost_value_target`` and the k-NN entries ``knn_index`` and
-    ``knn_volume`` that :meth:`prepare` writes.
+    :meth:`prepare` writes with the collecting actor), ``particle`` (the next-state entry the
+    estimators see, ``("next", "observation")``), ``cost`` (``("next", "cost")``, float
+    ``[n_traj, T, 1]`` of the cost value network's dtype: CEM has one constraint), ``done``,
+    ``terminated``, ``cost_value`` (the key the cost value network writes), ``cost_advantage``,
+    ``cost_value_target`` and the k-NN entries ``knn_index`` and ``knn_volume`` that
+    :meth:`prepare` writes. ``cost``, ``done`` and ``terminated`` must lie under ``"next"``.
+
+    Value estimator: the cost advantages and targets come from ``self.value_estimator``,
+    torchrl's :class:`~torchrl.objectives.value.GAE` by default (``gamma``, ``lmbda``);
+    :meth:`make_value_estimator` takes ``ValueEstimators.TD0``, ``TD1``, ``TDLambda`` or a
+    ready estimator instead (``VTrace`` is refused: it needs behaviour log-probs per step that
+    the estimator, not this loss, would own).
+
+    Differences from torchrl's losses, on purpose: the outputs are ``loss_entropy`` (the
+    negated entropy estimate) and ``loss_cost``, not ``loss_actor``; ``forward`` needs a batch
+    that went through :meth:`prepare` (the k-NN graph and frozen behaviour log-probs are per
+    epoch, not per call); there are no target networks, masks or priorities (on-policy, whole
+    trajectories).
+
+    The tensordict-free call takes the :attr:`in_keys` as keyword arguments, nested keys
+    joined by ``_`` (``next_observation``, ``next_done``, ``knn_index``, ...), and returns
+    the :attr:`out_keys` in order.
     """
 
     @dataclass
@@ -129,6 +172,8 @@ class CEMLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    default_value_estimator = ValueEstimators.GAE
+    REDUCTIONS = ("mean", "sum", "none")
 
     def __init__(
         self,
@@ -145,6 +190,7 @@ class CEMLoss(LossModule):
         lmbda: float = 0.95,
         normalize_advantage: bool = False,
         max_chunk_elements: int = 2**23,
+        reduction: str | None = None,
     ):
         super().__init__()
         if not 0.0 < gamma <= 1.0:
@@ -155,6 +201,14 @@ class CEMLoss(LossModule):
             raise ValueError(f"safety_lr={safety_lr} is not allowed: it must be >= 0.")
         if initial_safety_weight < 0:
             raise ValueError(f"initial_safety_weight={initial_safety_weight} is not allowed: it must be >= 0.")
+        reduction = "mean" if reduction is None else reduction
+        if reduction not in self.REDUCTIONS:
+            raise ValueError(f"reduction={reduction!r} is not allowed; allowed: {', '.join(self.REDUCTIONS)}.")
+        if not hasattr(actor, "get_dist"):
+            raise TypeError(
+                f"CEMLoss: the actor ({type(actor).__name__}) has no get_dist: give a probabilistic actor "
+                "(torchrl's ProbabilisticActor or torchrl_safe.modules.build_gaussian_actor)."
+            )
         self.actor = actor
         self.cost_value_network = cost_value_network
         self.estimator = KNNEntropyEstimator(k=k, eps=eps, features=features, max_chunk_elements=max_chunk_elements)
@@ -163,14 +217,119 @@ class CEMLoss(LossModule):
         self.gamma = float(gamma)
         self.lmbda = float(lmbda)
         self.normalize_advantage = normalize_advantage
+        self.reduction = reduction
+        self._in_keys = None
+        self._out_keys = None
         self.register_buffer("safety_weight", torch.tensor(float(initial_safety_weight)))
 
     @property
     def uses_cost(self) -> bool:
         return self.cost_value_network is not None
 
+    # -- keys -----------------------------------------------------------------------
+    def _estimator_keys(self) -> dict:
+        k = self.tensor_keys
+        return {
+            "value": k.cost_value,
+            "reward": _under_next(k.cost, "cost"),
+            "done": _under_next(k.done, "done"),
+            "terminated": _under_next(k.terminated, "terminated"),
+            "advantage": k.cost_advantage,
+            "value_target": k.cost_value_target,
+        }
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        self._in_keys = None
+        if self.uses_cost:
+            keys = self._estimator_keys()  # checks the cost/done keys lie under "next"
+            if self._value_estimator is not None:
+                self._value_estimator.set_keys(**keys)
+
+    def _set_in_keys(self):
+        k = self.tensor_keys
+        keys = [*self.actor.in_keys, k.action, k.sample_log_prob, k.particle, k.done, k.knn_index, k.knn_volume]
+        if self.uses_cost:
+            keys.append(k.cost_advantage)
+        self._in_keys = list(dict.fromkeys(keys))
+
+    @property
+    def in_keys(self):
+        """What :meth:`forward` reads (the actor's inputs and what :meth:`prepare` wrote)."""
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values):
+        self._in_keys = values
+
+    @property
+    def out_keys(self):
+        if self._out_keys is None:
+            keys = ["loss_entropy", "entropy", "kl", "safety_weight"]
+            if self.uses_cost:
+                keys[1:1] = ["loss_cost"]
+                keys.append("cost_surrogate")
+            self._out_keys = keys
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values):
+        self._out_keys = values
+
+    def _get(self, td: TensorDictBase, key: NestedKey, what: str, hint: str = "") -> torch.Tensor:
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"{type(self).__name__}: the batch has no {key!r} ({what}).{(' ' + hint) if hint else ''} "
+                f"Rename the key with loss.set_keys(...) if the data uses another name."
+            )
+        return value
+
+    # -- value estimator ------------------------------------------------------------
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        """The estimator of the cost advantages :math:`A^c` and the targets of :math:`V^c`.
+
+        ``ValueEstimators.GAE`` (default, with this loss's ``gamma`` and ``lmbda``), ``TD0``,
+        ``TD1``, ``TDLambda``, or a torchrl ``ValueEstimatorBase`` instance or subclass.
+        ``gamma``/``lmbda`` given here replace the loss's. Returns the loss.
+        """
+        if not self.uses_cost:
+            raise RuntimeError(
+                f"{type(self).__name__} has no cost value network, so no value estimator: MEPOL's loss has no TD "
+                "target (give CEMLoss a cost_value_network for the cost advantages)."
+            )
+        if value_type is None:
+            value_type = self.default_value_estimator
+        if isinstance(value_type, ValueEstimatorBase) or (
+            isinstance(value_type, type) and issubclass(value_type, ValueEstimatorBase)
+        ):
+            if isinstance(value_type, type):
+                hyperparams.setdefault("value_network", self.cost_value_network)
+            LossModule.make_value_estimator(self, value_type, **hyperparams)
+            if isinstance(value_type, type):
+                self._value_estimator.set_keys(**self._estimator_keys())
+            return self
+        classes = {ValueEstimators.GAE: GAE, ValueEstimators.TD0: TD0Estimator,
+                   ValueEstimators.TD1: TD1Estimator, ValueEstimators.TDLambda: TDLambdaEstimator}
+        if value_type not in classes:
+            raise NotImplementedError(
+                f"CEMLoss: value estimator {value_type} is not supported; use ValueEstimators.GAE (the default), "
+                "TD0, TD1 or TDLambda, or pass an estimator instance."
+            )
+        hp = dict(default_value_kwargs(value_type))
+        hp["gamma"] = self.gamma
+        if "lmbda" in hp:
+            hp["lmbda"] = self.lmbda
+        hp.update(hyperparams)
+        self.gamma = float(hp["gamma"])
+        if "lmbda" in hp:
+            self.lmbda = float(hp["lmbda"])
+        hp.setdefault("skip_existing", False)  # V^c changes between calls in one epoch: never reuse values
+        self.value_type = value_type
+        self._value_estimator = classes[value_type](value_network=self.cost_value_network, **hp)
+        self._value_estimator.set_keys(**self._estimator_keys())
+        return self
 
     # -- safety weight (eq 6.9-6.10) ------------------------------------------------
     @torch.no_grad()
@@ -184,20 +343,39 @@ class CEMLoss(LossModule):
     def _check_batch(self, td: TensorDictBase):
         if td.batch_dims != 2:
             raise ValueError(
-                f"CEMLoss expects a batch of trajectories of batch shape [n_traj, T] (time last); "
-                f"got batch_size={tuple(td.batch_size)}."
+                f"{type(self).__name__} expects a batch of trajectories of batch shape [n_traj, T] (time last); "
+                f"got batch_size={tuple(td.batch_size)}. The k-NN graph spans every next-state of the batch and "
+                f"the importance weights accumulate along each trajectory, so the trajectory layout is part of "
+                f"the estimator: collect with env.rollout(T) in an env of batch size [n_traj], or reshape a "
+                f"flat batch of whole trajectories with td.reshape(n_traj, T)."
+            )
+        names = td.names if td._has_names() else [None, None]
+        if names[0] == "time":
+            raise ValueError(
+                f"{type(self).__name__}: the batch's time dimension is first (names={names}); it must be last, "
+                "[n_traj, T]: transpose it with td.transpose(0, 1)."
             )
 
     def _log_prob(self, td: TensorDictBase) -> torch.Tensor:
+        action = self._get(td, self.tensor_keys.action, "the action taken")
         dist = self.actor.get_dist(td)
-        lp = dist.log_prob(td.get(self.tensor_keys.action))
-        return lp.reshape(td.batch_size)
+        lp = dist.log_prob(action)
+        if lp.dim() > td.batch_dims:  # a distribution without an event dim: independent action entries
+            lp = lp.flatten(td.batch_dims).sum(-1)
+        if lp.shape != td.batch_size:
+            raise ValueError(
+                f"{type(self).__name__}: the actor's log-prob has shape {tuple(lp.shape)}; expected the batch "
+                f"shape {tuple(td.batch_size)} (one log-prob per step)."
+            )
+        return lp
 
     def graph(self, td: TensorDictBase) -> KNNGraph:
         """The k-NN graph stored in ``td`` by :meth:`prepare`."""
-        idx = td.get(self.tensor_keys.knn_index)
-        vol = td.get(self.tensor_keys.knn_volume)
-        dim = select_features(td.get(self.tensor_keys.particle)[:1, :1], self.estimator.features).shape[-1]
+        hint = "call loss.prepare(batch) once per epoch first."
+        idx = self._get(td, self.tensor_keys.knn_index, "the k-NN neighbours", hint)
+        vol = self._get(td, self.tensor_keys.knn_volume, "the k-NN ball volumes", hint)
+        particle = self._get(td, self.tensor_keys.particle, "the next-states the estimators see")
+        dim = select_features(particle[:1, :1], self.estimator.features).shape[-1]
         return KNNGraph(indices=idx.flatten(0, 1), kth_distance=torch.empty(0), volume=vol.flatten(0, 1),
                         k=self.estimator.k, dim=dim)
 
@@ -212,7 +390,8 @@ class CEMLoss(LossModule):
         # recomputed (not the collector's value) so that on-policy ratios are exactly 1, also
         # for squashed actions whose log-prob is evaluated through atanh
         td.set(self.tensor_keys.sample_log_prob, self._log_prob(td))
-        g = self.estimator.fit(td.get(self.tensor_keys.particle), trajectory_dims=2)
+        particle = self._get(td, self.tensor_keys.particle, "the next-states the estimators see")
+        g = self.estimator.fit(particle, trajectory_dims=2)
         n_traj, T = td.batch_size
         td.set(self.tensor_keys.knn_index, g.indices.view(n_traj, T, -1))
         td.set(self.tensor_keys.knn_volume, g.volume.view(n_traj, T))
@@ -220,21 +399,48 @@ class CEMLoss(LossModule):
             self._cost_advantage(td)
         return td
 
+    def _value_dtype(self) -> torch.dtype:
+        for p in self.cost_value_network.parameters():
+            return p.dtype
+        return torch.get_default_dtype()
+
+    def _checked_cost(self, td: TensorDictBase) -> torch.Tensor:
+        key = self.tensor_keys.cost
+        cost = self._get(td, key, "the per-step cost")
+        expected = (*td.batch_size, 1)
+        dtype = self._value_dtype()
+        if not cost.is_floating_point() or cost.dtype != dtype:
+            raise TypeError(
+                f"{type(self).__name__}: the cost at {key!r} is {cost.dtype} of shape {tuple(cost.shape)}; expected "
+                f"{dtype} (the cost value network's dtype) of shape {list(expected)}. torchrl's "
+                "SafetyGymnasiumWrapper writes a float64 [*B] cost: add "
+                "torchrl_safe.transforms.SafetyGymnasiumCostAdapter to the env."
+            )
+        if tuple(cost.shape) != expected:
+            more = (f" CEM takes one constraint; this cost has {cost.shape[-1]}."
+                    if cost.ndim == len(expected) and tuple(cost.shape[:-1]) == tuple(td.batch_size) else "")
+            raise ValueError(
+                f"{type(self).__name__}: the cost at {key!r} has shape {tuple(cost.shape)}; expected "
+                f"[n_traj, T, 1] = {list(expected)}.{more}"
+            )
+        return cost
+
     @torch.no_grad()
     def _cost_advantage(self, td: TensorDictBase):
-        value = self.cost_value_network(td.select(*self.cost_value_network.in_keys).clone())
-        v = value.get(self.tensor_keys.cost_value)
-        nxt = td.get("next").select(*self.cost_value_network.in_keys).clone()
-        v_next = self.cost_value_network(nxt).get(self.tensor_keys.cost_value)
-        cost = td.get(self.tensor_keys.cost)
-        if cost.shape[-1] != 1:
-            raise ValueError(f"CEMLoss takes one constraint (cost of shape [..., 1]); got {tuple(cost.shape)}.")
-        done = td.get(self.tensor_keys.done).reshape(cost.shape)
-        terminated = td.get(self.tensor_keys.terminated).reshape(cost.shape)
-        adv, target = generalized_advantage_estimate(
-            self.gamma, self.lmbda, v, v_next, cost, done, terminated, time_dim=-2
-        )
-        td.set(self.tensor_keys.cost_value_target, target)
+        cost = self._checked_cost(td)
+        work = td.copy()  # the estimator writes the values it computes into its input: keep them out of td
+        for key, what in ((self.tensor_keys.done, "the done flags"),
+                          (self.tensor_keys.terminated, "the termination flags")):
+            flag = self._get(td, key, what)
+            if flag.numel() != cost.numel():
+                raise ValueError(
+                    f"{type(self).__name__}: {key!r} has shape {tuple(flag.shape)}; expected [n_traj, T, 1] = "
+                    f"{list(cost.shape)}."
+                )
+            work.set(key, flag.reshape(cost.shape))
+        self.value_estimator(work)
+        adv = work.get(self.tensor_keys.cost_advantage)
+        td.set(self.tensor_keys.cost_value_target, work.get(self.tensor_keys.cost_value_target))
         if self.normalize_advantage:
             adv = (adv - adv.mean()) / adv.std().clamp_min(1e-8)
         td.set(self.tensor_keys.cost_advantage, adv)
@@ -260,36 +466,40 @@ class CEMLoss(LossModule):
 
     def cost_value_loss(self, td: TensorDictBase) -> torch.Tensor:
         """:math:`\\mathbb E[(V^c(s) - \\hat V^c_{target})^2]` on ``td`` (targets from :meth:`prepare`)."""
-        target = td.get(self.tensor_keys.cost_value_target)
+        target = self._get(td, self.tensor_keys.cost_value_target, "the cost value targets",
+                           "call loss.prepare(batch) first.")
         pred = self.cost_value_network(td.select(*self.cost_value_network.in_keys).clone()).get(
             self.tensor_keys.cost_value
         )
         return (pred - target).pow(2).mean()
 
     # -- the policy loss ------------------------------------------------------------
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Losses ``loss_entropy`` (:math:`-\\hat{\\mathcal H}`) and ``loss_cost`` (:math:`\\omega J_g`), with metrics.
+        """Losses ``loss_entropy`` (:math:`-\\hat{\\mathcal H}`, eq 6.11) and ``loss_cost`` (:math:`\\omega J_g`, eq 6.12).
 
-        Metrics (detached): ``entropy``, ``kl`` (:math:`\\hat D_{KL}`), ``cost_surrogate``
-        (:math:`J_g`), ``safety_weight``. ``tensordict`` must have been through :meth:`prepare`.
+        Metrics (detached): ``entropy``, ``kl`` (:math:`\\hat D_{KL}`, Algorithm 7 line 10),
+        ``cost_surrogate`` (:math:`J_g`), ``safety_weight``. ``tensordict`` must have been
+        through :meth:`prepare`.
         """
         td = tensordict
         self._check_batch(td)
-        for key in (self.tensor_keys.knn_index, self.tensor_keys.sample_log_prob):
-            if key not in td.keys(True):
-                raise KeyError(f"CEMLoss: {key!r} is missing; call loss.prepare(batch) once per epoch first.")
-        new_lp = self._log_prob(td)
-        log_ratio = new_lp - td.get(self.tensor_keys.sample_log_prob)
-        starts = episode_starts(td.get(self.tensor_keys.done))
-        weights = self.estimator.weights(log_ratio, starts)
+        hint = "call loss.prepare(batch) once per epoch first."
+        behaviour = self._get(td, self.tensor_keys.sample_log_prob, "the behaviour log-probs", hint)
         g = self.graph(td)
+        new_lp = self._log_prob(td)
+        log_ratio = new_lp - behaviour.reshape(td.batch_size)
+        starts = episode_starts(self._get(td, self.tensor_keys.done, "the done flags"))
+        weights = self.estimator.weights(log_ratio, starts)
         entropy = knn_entropy(g, weights, self.estimator.eps)
         kl = knn_kl(g, weights, self.estimator.eps)
         out = {"loss_entropy": -entropy, "entropy": entropy.detach(), "kl": kl.detach()}
         if self.uses_cost:
-            adv = td.get(self.tensor_keys.cost_advantage).reshape(td.batch_size)
-            surrogate = (log_ratio.exp() * adv).mean()
-            out["loss_cost"] = self.safety_weight * surrogate
+            adv = self._get(td, self.tensor_keys.cost_advantage, "the cost advantages", hint)
+            terms = log_ratio.exp() * adv.reshape(td.batch_size)
+            surrogate = terms.mean()
+            reduced = {"mean": surrogate, "sum": terms.sum(), "none": terms}[self.reduction]
+            out["loss_cost"] = self.safety_weight * reduced
             out["cost_surrogate"] = surrogate.detach()
         out["safety_weight"] = self.safety_weight.clone()
         return TensorDict(out, batch_size=[])
@@ -301,11 +511,16 @@ class CEMLoss(LossModule):
 
 
 class MEPOLLoss(CEMLoss):
-    """MEPOL (Mutti et al. 2021): :class:`CEMLoss` without a cost term (:math:`-\\hat{\\mathcal H}` only)."""
+    """MEPOL (Mutti et al. 2021): :class:`CEMLoss` without a cost term (:math:`-\\hat{\\mathcal H}` only, eq 6.11 with :math:`\\omega = 0`).
+
+    Same keys, batch shape and tensordict-free call as :class:`CEMLoss`; it reads no cost and
+    has no value estimator (:meth:`make_value_estimator` raises).
+    """
 
     def __init__(self, actor: TensorDictModule, *, k: int = 4, eps: float = 1e-9,
-                 features: FeatureSelector = None, max_chunk_elements: int = 2**23):
-        super().__init__(actor, None, k=k, eps=eps, features=features, max_chunk_elements=max_chunk_elements)
+                 features: FeatureSelector = None, max_chunk_elements: int = 2**23, reduction: str | None = None):
+        super().__init__(actor, None, k=k, eps=eps, features=features, max_chunk_elements=max_chunk_elements,
+                         reduction=reduction)
 
     def update_safety_weight(self, episode_cost) -> torch.Tensor:
         """MEPOL ignores costs: the weight stays 0."""
@@ -343,6 +558,11 @@ class KNNTrustRegion:
             raise ValueError(f"max_steps={max_steps} is not allowed: it must be >= 1.")
         if max_backtracks < 0:
             raise ValueError(f"max_backtracks={max_backtracks} is not allowed: it must be >= 0.")
+        if getattr(loss_module, "reduction", "mean") != "mean":
+            raise ValueError(
+                f"KNNTrustRegion needs a loss with reduction='mean' (eq 6.12's surrogate); this one has "
+                f"reduction={loss_module.reduction!r}."
+            )
         self.loss_module = loss_module
         self.optimizer = optimizer
         self.kl_threshold = float(kl_threshold)
