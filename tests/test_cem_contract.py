@@ -239,3 +239,21 @@ def test_tensordict_free_call_and_out_keys():
     mepol = MEPOLLoss(actor, k=4)
     assert "loss_cost" not in mepol.out_keys and "cost_advantage" not in mepol.in_keys
     assert set(mepol(mepol.prepare(td.clone())).keys()) == set(mepol.out_keys)
+
+
+def test_trainer_reads_the_loss_keys():
+    from torchrl.envs import RenameTransform, TransformedEnv
+
+    from torchrl_safe.exploration import CEMTrainer
+
+    torch.manual_seed(0)
+    env = TransformedEnv(make_env("basicnav", batch_size=N, seed=0, max_episode_steps=T),
+                         RenameTransform(["cost"], ["c"], create_copy=False))
+    actor = build_gaussian_actor(2, 2, (16,))
+    loss = _loss(actor)
+    loss.set_keys(cost=("next", "c"))
+    trainer = CEMTrainer(env, actor, loss, KNNTrustRegion(loss, torch.optim.Adam(actor.parameters(), 1e-3), 0.5),
+                         horizon=T, value_optimizer=torch.optim.Adam(loss.cost_value_network.parameters()),
+                         value_steps=2, progress=False)
+    m = trainer.run_epoch()
+    assert m["episode_cost"] >= 0 and m["kept_steps"] >= 0

@@ -78,7 +78,14 @@ class CEMTrainer:
     def run_epoch(self) -> dict:
         start = time.perf_counter()
         batch = self.collect()
-        episode_cost = mean_episode_cost(batch.get(("next", "cost")), batch.get(("next", "done")))
+        keys = self.loss.tensor_keys
+        cost = batch.get(keys.cost, None)
+        if cost is None and not self.loss.uses_cost:  # MEPOL in a cost-free env
+            episode_cost = torch.tensor(float("nan"))
+        else:
+            if cost is None:
+                raise KeyError(f"CEMTrainer: the collected batch has no cost at {keys.cost!r}.")
+            episode_cost = mean_episode_cost(cost, batch.get(keys.done))
         omega = self.loss.update_safety_weight(episode_cost)
         value_loss = float("nan")
         if self.loss.uses_cost:
