@@ -51,3 +51,11 @@ def test_wcsac_recipe_trains_and_evaluates_two_constraints(tmp_path, critic):
     (entry,) = summary.values()
     assert {"expected_cost[0]", "expected_cost[1]", "violation_rate[1]", "cvar_0.1[1]"} <= set(entry["metrics"])
     assert entry["metrics"]["expected_cost[1]"]["mean"] == pytest.approx(metrics["expected_cost"][1])
+
+    if critic == "iqn":  # the stand-alone evaluation of the saved policy reports both constraints too
+        out = tmp_path / "re_eval"
+        again = subprocess.run([sys.executable, str(REPO / "recipes" / "evaluate.py"), f"run_dir={run}",
+                                "episodes=4", "num_envs=2", f"out_dir={out}"], capture_output=True, text=True,
+                               timeout=120)
+        assert again.returncode == 0, again.stderr[-3000:]
+        assert json.loads((out / "eval.json").read_text())["num_constraints"] == 2

@@ -11,6 +11,11 @@ dissertation's evaluations):
 * ``violation_rate`` -- the fraction of episodes with :math:`C_i > d`;
 
 each with a percentile-bootstrap 95 % interval over resampled episodes.
+
+With ``M`` constraints (episode costs ``[N, M]``) every cost metric is computed per constraint
+against its own limit, and ``violation_rate_any`` counts the episodes over at least one limit;
+the bootstrap resamples whole episodes, so the constraints' intervals come from the same draws.
+A constraint whose episode costs are not all finite has NaN cost metrics.
 """
 
 from __future__ import annotations
