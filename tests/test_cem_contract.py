@@ -209,10 +209,11 @@ def test_state_dict_round_trip():
     actor, td = _data()
     loss = _loss(actor)
     loss.update_safety_weight(5.0)
+    loss.prepare(td.clone())  # builds the value estimator too (its gamma/lmbda buffers are in the state)
     state = loss.state_dict()
-    assert sorted(state) == sorted(set(state))
     n_params = sum(1 for _ in loss.parameters())
-    assert len([k for k in state if k != "safety_weight"]) == n_params  # every tensor once
+    params = [k for k in state if k != "safety_weight" and not k.startswith("_value_estimator.")]
+    assert len(params) == n_params  # every network tensor once (the estimator holds V^c unregistered)
     torch.manual_seed(123)
     other = CEMLoss(build_gaussian_actor(2, 2, (16, 16)), _vnet(), k=4, cost_limit=1.0)
     other.load_state_dict(state)
