@@ -258,3 +258,17 @@ def test_trainer_reads_the_loss_keys():
                          value_steps=2, progress=False)
     m = trainer.run_epoch()
     assert m["episode_cost"] >= 0 and m["kept_steps"] >= 0
+
+
+def test_double_precision_loss_on_a_double_batch():
+    actor, td = _data()
+    loss = _loss(actor)
+    ref = loss(loss.prepare(td.clone()))
+    loss.double()
+    td64 = td.apply(lambda x: x.double() if x.is_floating_point() else x)
+    out = loss(loss.prepare(td64))
+    assert out["loss_cost"].dtype == torch.float64
+    assert torch.allclose(out["loss_entropy"].float(), ref["loss_entropy"], atol=1e-4)
+    assert torch.allclose(out["loss_cost"].float(), ref["loss_cost"], atol=1e-4)
+    with pytest.raises(TypeError, match="is torch.float32 .* expected torch.float64"):
+        loss.prepare(td.clone())  # a float32 cost for a float64 critic is named, not silently cast

@@ -387,6 +387,8 @@ class CEMLoss(LossModule):
         :meth:`fit_cost_value` if the cost critic is trained on this batch).
         """
         self._check_batch(td)
+        if self.uses_cost:
+            self._checked_cost(td)  # before any network runs: a wrong cost is named, not a matmul dtype error
         # recomputed (not the collector's value) so that on-policy ratios are exactly 1, also
         # for squashed actions whose log-prob is evaluated through atanh
         td.set(self.tensor_keys.sample_log_prob, self._log_prob(td))
