@@ -41,7 +41,9 @@ def plot_cost_distribution(
     if limits.numel() == 1:
         limits = limits.expand(m)
     elif limits.numel() != m:
-        raise ValueError(f"cost_limit has {limits.numel()} entries for {m} constraint(s): give one or one per constraint.")
+        raise ValueError(
+            f"cost_limit has {limits.numel()} entries for {m} constraint(s): give one or one per constraint."
+        )
     fig, axes = plt.subplots(m, 2, figsize=(10, 3.6 * m), squeeze=False)
     for j in range(m):
         ax_h, ax_c = axes[j]

@@ -478,7 +478,8 @@ class CEMLoss(LossModule):
     # -- the policy loss ------------------------------------------------------------
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Losses ``loss_entropy`` (:math:`-\\hat{\\mathcal H}`, eq 6.11) and ``loss_cost`` (:math:`\\omega J_g`, eq 6.12).
+        """Losses ``loss_entropy`` (:math:`-\\hat{\\mathcal H}`, eq 6.11) and ``loss_cost``
+        (:math:`\\omega J_g`, eq 6.12).
 
         Metrics (detached): ``entropy``, ``kl`` (:math:`\\hat D_{KL}`, Algorithm 7 line 10),
         ``cost_surrogate`` (:math:`J_g`), ``safety_weight``. ``tensordict`` must have been
@@ -513,7 +514,9 @@ class CEMLoss(LossModule):
 
 
 class MEPOLLoss(CEMLoss):
-    """MEPOL (Mutti et al. 2021): :class:`CEMLoss` without a cost term (:math:`-\\hat{\\mathcal H}` only, eq 6.11 with :math:`\\omega = 0`).
+    """MEPOL (Mutti et al. 2021): :class:`CEMLoss` without a cost term.
+
+    Only :math:`-\\hat{\\mathcal H}` (eq 6.11 with :math:`\\omega = 0`).
 
     Same keys, batch shape and tensordict-free call as :class:`CEMLoss`; it reads no cost and
     has no value estimator (:meth:`make_value_estimator` raises).
