@@ -150,4 +150,26 @@ def test_evaluate_policy_writes_per_constraint_eval_json_and_figure(tmp_path):
     assert saved["cvar"]["0.5"] == pytest.approx([4.0, 40 / 3]) and saved == json.loads(json.dumps(m))
     assert torch.load(tmp_path / "episodes.pt")["costs"].shape == (6, 2)
     assert (tmp_path / "cost_distribution.png").stat().st_size > 0
-    plot_cost_distribution({"a": torch.rand(10), "b": torch.tensor([1.0, float("nan")])}, 0.5, tmp_path / "one.png")
+    one = plot_cost_distribution({"a": torch.rand(10), "b": torch.tensor([1.0, float("nan")])}, 0.5,
+                                 tmp_path / "one.png")
+    import matplotlib.image as mpimg
+
+    # one row of (histogram, CDF) panels per constraint
+    assert mpimg.imread(tmp_path / "cost_distribution.png").shape[0] > 1.8 * mpimg.imread(one).shape[0]
+    with pytest.raises(ValueError, match="cost_limit has 3 entries for 2 constraint"):
+        plot_cost_distribution(torch.rand(10, 2), [1.0, 2.0, 3.0], tmp_path / "bad.png")
+
+
+def test_num_constraints_reads_the_cost_spec():
+    from torchrl_safe.training.builders import num_constraints
+
+    assert num_constraints(_TwoCostEnv(n=3)) == 2
+    assert num_constraints(make_env("spy_bimodal", batch_size=3)) == 1
+
+    class WrapperLike(_TwoCostEnv):  # SafetyGymnasiumWrapper's float64 [*B] cost
+        def __init__(self):
+            super().__init__(n=3)
+            self.observation_spec = Composite(observation=Unbounded(shape=(3, 1)),
+                                              cost=Unbounded(shape=(3,), dtype=torch.float64), shape=(3,))
+
+    assert num_constraints(WrapperLike()) == 1

@@ -73,6 +73,14 @@ def build_actor(env: EnvBase, network_cfg, observation_key="observation"):
     return build_tanh_normal_actor(**net), net
 
 
+def num_constraints(env: EnvBase) -> int:
+    """``M`` of an env whose cost spec is ``[*B, M]`` (1 for a ``[*B]`` cost or none in the spec)."""
+    spec = env.observation_spec.get(COST_KEY, None)
+    if spec is None or len(spec.shape) != len(env.batch_size) + 1:
+        return 1
+    return int(spec.shape[-1])
+
+
 def episode_cost_limit(cfg) -> float:
     """The episode cost limit ``d``: ``cost_limit`` if set, else the env config's."""
     return float(cfg["cost_limit"] if cfg.get("cost_limit") is not None else cfg["env"]["cost_limit"])
@@ -107,7 +115,7 @@ def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
         loss.make_value_estimator(gamma=algo["gamma"])
         return loss, d_bar
     critic_settings = {k: v for k, v in critic_cfg.items() if k != "name"}
-    n_constraints = int(env.observation_spec[COST_KEY].shape[-1]) if COST_KEY in env.observation_spec.keys() else 1
+    n_constraints = num_constraints(env)
     cost_critic = make_cost_critic(
         critic_cfg["name"], obs_dim, act_dim, hidden, gamma=algo["gamma"], activation=activation,
         n_constraints=n_constraints, **critic_settings
