@@ -12,17 +12,30 @@ Parameters with one leading ensemble dimension (``[E, out, in]`` weights, as
 ``convert_to_functional(..., expand_dim=E)`` makes) run all members at once with batched
 matrix products; the output then has a leading ``E`` dimension.
 
-Anything not recognised returns ``None``: the caller keeps the generic TensorDict path.
+Anything not recognised returns ``None``: the caller keeps the generic TensorDict path. Modules
+are recognised by their exact class (a subclass may override ``forward``), so a user's network
+never silently gets a different computation: ``nn.Linear``, ``nn.Sequential``, torchrl's ``MLP``
+with an integer ``out_features``, parameter- and buffer-free modules (called as they are), and
+modules that describe themselves through a ``compile_functional(prefix)`` hook (the library's own).
+
+Why hand-written rather than ``torch.func``: the loss already holds the parameters as
+TensorDicts, and a ``functional_call`` + ``vmap`` over the twin critics costs more per call on a
+CPU than one ``baddbmm`` per layer (the torchrl-0.15 notes: vmap over critic ensembles brings
+nothing on CPU, the gap is per-call Python overhead); ``benchmarks/update_speed.py`` holds the
+fast path to >= 0.9x a hand-written PyTorch update. The generic path of every loss is the
+torchrl one (``params.to_module`` / ``_vmap_func``) and the tests check both give the same numbers.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import Callable, Sequence
 
 import torch
+from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 Fn = Callable[..., torch.Tensor]
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -60,7 +73,7 @@ def _compile(module: nn.Module, prefix: tuple) -> tuple[Fn, list[tuple]] | None:
 
     ``params`` is the list of tensors at ``paths`` (in order); ``fn`` reads its slice.
     """
-    if isinstance(module, nn.Linear):
+    if type(module) is nn.Linear:
         has_bias = module.bias is not None
         paths = [prefix + ("weight",)] + ([prefix + ("bias",)] if has_bias else [])
 
@@ -68,7 +81,9 @@ def _compile(module: nn.Module, prefix: tuple) -> tuple[Fn, list[tuple]] | None:
             return ensemble_linear(x, params[0], params[1] if has_bias else None)
 
         return linear, paths
-    if isinstance(module, nn.Sequential):
+    if type(module) is MLP and not isinstance(module.out_features, int):
+        return None  # MLP reshapes its output to a tuple out_features
+    if type(module) in (nn.Sequential, MLP):
         parts = []
         paths: list[tuple] = []
         for name, child in module.named_children():
@@ -91,8 +106,9 @@ def _compile(module: nn.Module, prefix: tuple) -> tuple[Fn, list[tuple]] | None:
             return out[0] if len(out) == 1 else out
 
         return sequential, paths
-    compile_hook = getattr(module, "compile_functional", None)
-    if compile_hook is not None:
+    compile_hook = getattr(type(module), "compile_functional", None)
+    if compile_hook is not None and type(module).__module__.startswith("torchrl_safe."):
+        compile_hook = module.compile_functional
         return compile_hook(prefix)
     if next(iter(module.parameters(recurse=True)), None) is None and next(iter(module.buffers()), None) is None:
         return (lambda params, *inputs: module(*inputs)), []
@@ -120,13 +136,24 @@ class FunctionalNetwork:
         return plist
 
     def __call__(self, plist, *inputs):
+        if plist and plist[0].ndim == 3 and inputs[0].ndim != 2:
+            # an ensemble ([E, out, in] weights) over inputs shared by its members: run them as rows
+            # [n, in] so that a leading batch dimension is never read as the ensemble dimension
+            lead = inputs[0].shape[:-1]
+            out = self.fn(plist, *[x.reshape(-1, x.shape[-1]) for x in inputs])
+            if isinstance(out, tuple):
+                return tuple(o.reshape(o.shape[0], *lead, o.shape[-1]) for o in out)
+            return out.reshape(out.shape[0], *lead, out.shape[-1])
         return self.fn(plist, *inputs)
+
+
+_PLAIN_TD_MODULES = (TensorDictModule, ValueOperator)
 
 
 def functional_network(td_module: nn.Module) -> FunctionalNetwork | None:
     """Compile a ``TensorDictModule`` (e.g. a ``ValueOperator`` over an ``MLP``); ``None`` if unsupported."""
     inner = getattr(td_module, "module", None)
-    if inner is None or not hasattr(td_module, "in_keys") or not hasattr(td_module, "out_keys"):
+    if type(td_module) not in _PLAIN_TD_MODULES or inner is None or getattr(td_module, "_kwargs", None) is not None:
         return None
     compiled = _compile(inner, ("module",))
     if compiled is None:
@@ -173,17 +200,31 @@ class FunctionalTanhNormalActor:
         return tanh_normal_rsample(loc, scale, self.low.to(loc), self.high.to(loc))
 
 
+def _default(cls, name):
+    return inspect.signature(cls.__init__).parameters[name].default
+
+
 def functional_tanh_normal_actor(actor: nn.Module) -> FunctionalTanhNormalActor | None:
-    """Compile a ``ProbabilisticActor`` = (``TensorDictModule`` writing loc/scale, ``TanhNormal``); else ``None``."""
-    if not isinstance(actor, ProbabilisticActor) or len(actor.module) != 2:
+    """Compile a ``ProbabilisticActor`` = (``TensorDictModule`` writing loc/scale, ``TanhNormal``); else ``None``.
+
+    Recognised: ``TanhNormal`` with ``tanh_loc`` off (torchrl's default, read from its signature) and
+    only ``low``/``high``/``tanh_loc``/``upscale`` given (``upscale`` is unused without ``tanh_loc``),
+    over a plain ``TensorDictModule`` reading one entry. The sample is the distribution's ``rsample``
+    and the log-density is computed from the pre-tanh value, which is exact where torchrl's
+    ``log_prob(action)`` inverts the (float-saturated) tanh: the two agree except for actions
+    within float32 rounding of the bounds.
+    """
+    if type(actor) is not ProbabilisticActor or len(actor.module) != 2:
         return None
     head, prob = actor.module[0], actor.module[1]
-    if getattr(prob, "distribution_class", None) is not TanhNormal:
+    if getattr(prob, "distribution_class", None) is not TanhNormal or type(head) is not TensorDictModule:
         return None
     kwargs = dict(getattr(prob, "distribution_kwargs", {}))
-    if kwargs.pop("tanh_loc", True) or set(kwargs) - {"low", "high"}:
+    if kwargs.pop("tanh_loc", _default(TanhNormal, "tanh_loc")) or set(kwargs) - {"low", "high", "upscale"}:
         return None
-    if list(head.out_keys) != list(prob.in_keys) or len(head.in_keys) != 1:
+    if list(getattr(prob, "dist_keys", ["loc", "scale"])) != ["loc", "scale"]:
+        return None
+    if list(head.out_keys) != list(prob.in_keys) or len(head.in_keys) != 1 or head._kwargs is not None:
         return None
     compiled = _compile(head.module, ("module", "0", "module"))
     if compiled is None:

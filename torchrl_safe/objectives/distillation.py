@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import dispatch
 
 from torchrl_safe.objectives.wcsac import WCSACLoss
 
@@ -103,15 +104,10 @@ class DistillationLoss(WCSACLoss):
         self.guide_log_prob_min = guide_log_prob_min
         self.ratio_in_square = bool(ratio_in_square)
         self.register_buffer("progress", torch.zeros(()))
-        self._sync_cost_critic_keys()
+        self._in_keys = None
 
-    def _sync_cost_critic_keys(self) -> None:
-        # The importance ratios weight the cost critic's loss too.
-        self.cost_critic.set_keys(sample_weight=self.tensor_keys.sample_weight)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if "sample_weight" in kwargs and hasattr(self, "cost_critic"):
-            self._sync_cost_critic_keys()
+    def _extra_in_keys(self) -> list:
+        return [] if getattr(self, "regularization", "sagui") == "none" else [self.tensor_keys.guide_log_prob]
 
     def set_progress(self, fraction: float) -> None:
         """Set the training progress :math:`p \\in [0, 1]` that ``"decreg"`` decays with."""
@@ -160,15 +156,16 @@ class DistillationLoss(WCSACLoss):
     def _target_entropy_weight(self) -> torch.Tensor:
         return self.entropy_weight.detach() + self.kl_weight
 
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.decay_updates is not None:
             self.progress.fill_(min(1.0, int(self.updates) / self.decay_updates))
             self.updates += 1
-        out = super().forward(tensordict)
-        out.set("kl_weight", self.kl_weight)
+        return super().forward(tensordict)
+
+    def _add_stats(self, rows, out: dict) -> None:
+        out["kl_weight"] = self.kl_weight
         if self.regularization != "none":
-            out.set("guide_log_prob", self._guide_reward(tensordict).mean().detach())
-        weight = tensordict.get(self.tensor_keys.sample_weight, None)
-        if weight is not None:
-            out.set("importance_ratio", weight.mean().detach())
-        return out
+            out["guide_log_prob"] = self._guide_reward(rows.td).mean().detach()
+        if rows.sample_weight is not None:
+            out["importance_ratio"] = rows.sample_weight.mean().detach()

@@ -33,7 +33,7 @@ from tensordict.nn import TensorDictModule
 
 from torchrl_safe.modules.functional import functional_network
 from torchrl_safe.modules.risk import gaussian_cvar
-from torchrl_safe.objectives.cost_critic import CostCriticLoss, weighted_mean
+from torchrl_safe.objectives.cost_critic import CostCriticLoss, _out_features
 
 
 class GaussianCostLoss(CostCriticLoss):
@@ -49,6 +49,10 @@ class GaussianCostLoss(CostCriticLoss):
             the published code.
         var_min, var_max: the clip of the variance target (published: 1e-8, 1e8).
         value_key, variance_key: the entries the network writes.
+        reduction: see :class:`~torchrl_safe.objectives.CostCriticLoss`.
+
+    Any module writing the two entries works; the library's
+    :class:`~torchrl_safe.modules.cost_networks.GaussianCostNetwork` runs on the tensor-level fast path.
     """
 
     cost_network: TensorDictModule
@@ -64,8 +68,9 @@ class GaussianCostLoss(CostCriticLoss):
         var_max: float = 1e8,
         value_key: str = "cost_value",
         variance_key: str = "cost_variance",
+        reduction: str | None = None,
     ):
-        super().__init__(gamma=gamma)
+        super().__init__(gamma=gamma, reduction=reduction)
         if not 0.0 <= var_min < var_max:
             raise ValueError(f"var_min={var_min}, var_max={var_max} are not allowed: need 0 <= var_min < var_max.")
         out_keys = list(getattr(cost_network, "out_keys", []))
@@ -82,6 +87,8 @@ class GaussianCostLoss(CostCriticLoss):
         self.convert_to_functional(cost_network, "cost_network", create_target_params=True)
         fn = functional_network(cost_network)
         self._fn = fn if fn is not None and list(fn.out_keys) == [value_key, variance_key] else None
+        if self._fn is not None:
+            self.num_constraints = _out_features(cost_network)
 
     def _mean_var(self, tensordict: TensorDictBase, params, detach: bool = False):
         fn = self._fn
@@ -100,11 +107,11 @@ class GaussianCostLoss(CostCriticLoss):
         return gaussian_cvar(mean, var, alpha)
 
     def targets(self, tensordict: TensorDictBase, online_mean: torch.Tensor):
-        r"""``(y_Q, y_V)`` of eq 3.5-3.6 given the online mean :math:`Q^c(s, a)` (no gradient)."""
+        r"""``(y_Q, y_V)`` of eq 3.5-3.6 given the online mean :math:`Q^c(s, a)` (no gradient), rows ``[n, M]``."""
         with torch.no_grad():
             next_mean, next_var = self._mean_var(tensordict.get("next"), self.target_cost_network_params)
-            cost = self._cost(tensordict)
-            not_done = self._not_done(tensordict)
+            cost = self._cost(tensordict, online_mean)
+            not_done = self._not_done(tensordict, online_mean)
             g = self.gamma
             target_mean = cost + g * not_done * next_mean
             bootstrap = 2.0 * g * cost * next_mean + g * g * (next_var + next_mean.pow(2))
@@ -113,30 +120,27 @@ class GaussianCostLoss(CostCriticLoss):
             target_var = (cost.pow(2) + bootstrap - online_mean.detach().pow(2)).clamp(self.var_min, self.var_max)
         return target_mean, target_var
 
-    def _loss(self, tensordict: TensorDictBase):
+    def _terms(self, tensordict: TensorDictBase):
         mean, var = self._mean_var(tensordict, self.cost_network_params)
         target_mean, target_var = self.targets(tensordict, mean)
-        weight = self._sample_weight(tensordict)
-        loss_mean = weighted_mean(0.5 * (mean - target_mean).pow(2), weight)
-        loss_var = weighted_mean(0.5 * (var + target_var - 2.0 * (var * target_var).sqrt()), weight)
-        out = TensorDict(
-            {
-                "loss_cost": loss_mean + loss_var,
-                "cost_mean_error": loss_mean.detach(),
-                "cost_variance_error": loss_var.detach(),
-                "cost_value": mean.detach().mean(),
-                "cost_variance": var.detach().mean(),
-                "cost_target": target_mean.mean(),
-            },
-            [],
-        )
-        return out, mean, var
+        loss_mean = (0.5 * (mean - target_mean).pow(2)).mean(-1)
+        loss_var = (0.5 * (var + target_var - 2.0 * (var * target_var).sqrt())).mean(-1)
+        losses = {
+            "loss_cost": loss_mean + loss_var,
+            "cost_mean_error": loss_mean.detach(),
+            "cost_variance_error": loss_var.detach(),
+        }
+        stats = {
+            "cost_value": mean.detach().mean(),
+            "cost_variance": var.detach().mean(),
+            "cost_target": target_mean.mean(),
+        }
+        return losses, stats, mean, var
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._loss(tensordict)[0]
+    def terms(self, tensordict: TensorDictBase):
+        return self._terms(tensordict)[:2]
 
-    def loss_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
-        out, mean, var = self._loss(tensordict)
+    def terms_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
+        losses, stats, mean, var = self._terms(tensordict)
         risk_pi = self.risk(self._policy_td(tensordict, policy_action), alpha, detach_params=True)
-        return out, gaussian_cvar(mean.detach(), var.detach(), alpha), risk_pi
-
+        return losses, stats, gaussian_cvar(mean.detach(), var.detach(), alpha), risk_pi

@@ -34,6 +34,12 @@ about twice a Gaussian one. The recipes' ``conf/critic/iqn.yaml`` shares them. W
 the buffer and the policy :math:`\Gamma` share their tail fractions.
 
 With ``M`` constraints the network writes ``[*B, N, M]`` and the loss sums over constraints.
+
+Any network works, by keys: a ``TensorDictModule`` reading the observation entries, the action
+entry and ``fraction_key`` (fractions ``[n, N]``) and writing ``[n, N, M]`` quantiles at its first
+out key. A :class:`~torchrl_safe.modules.quantile_network.QuantileCostNetwork` (exactly that class,
+reading ``(observation, action, fractions)`` in that order) runs on its compiled tensor-level path,
+which also folds the linear head into the fraction product; both paths draw the same fractions.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ from torch import nn
 
 from torchrl_safe.modules.quantile_network import QuantileCostNetwork
 from torchrl_safe.modules.risk import _check_alpha
-from torchrl_safe.objectives.cost_critic import CostCriticLoss, weighted_mean
+from torchrl_safe.objectives.cost_critic import CostCriticLoss, _out_features
 
 FRACTION_MODES = ("uniform", "random_width")
 
@@ -66,12 +72,13 @@ def huber_quantile_loss(rho: torch.Tensor, tau: torch.Tensor, kappa: float, norm
     return (tau - (rho.detach() < 0).to(rho.dtype)).abs() * huber
 
 
-def random_width_fractions(shape, generator: torch.Generator | None = None, device=None, min_width: float = 0.1):
+def random_width_fractions(shape, generator: torch.Generator | None = None, device=None, min_width: float = 0.1,
+                           dtype=None):
     r"""The published random fractions: ``(widths, right_end_points, mid_points)``, each ``shape``.
 
     Widths :math:`(u_i + 0.1) / \sum_k (u_k + 0.1)` along the last dimension.
     """
-    w = torch.rand(tuple(shape), generator=generator, device=device) + min_width
+    w = torch.rand(tuple(shape), generator=generator, device=device, dtype=dtype) + min_width
     w = w / w.sum(-1, keepdim=True)
     right = w.cumsum(-1)
     return w, right, right - 0.5 * w
@@ -81,10 +88,9 @@ class QuantileCostLoss(CostCriticLoss):
     r"""IQN safety critic (WCSAC-IQN), see the module docstring for the maths.
 
     Args:
-        quantile_network: a ``TensorDictModule`` around a
-            :class:`~torchrl_safe.modules.quantile_network.QuantileCostNetwork` (e.g.
-            :func:`~torchrl_safe.modules.quantile_network.build_quantile_cost_critic`); its
-            first two ``in_keys`` are the observation and action entries.
+        quantile_network: a ``TensorDictModule`` reading the observation entries, the action entry and
+            ``fraction_key`` and writing quantiles ``[n, N, M]`` for fractions ``[n, N]``, e.g.
+            :func:`~torchrl_safe.modules.quantile_network.build_quantile_cost_critic` (the fast path).
         gamma: the discount factor.
         num_quantiles: :math:`N`, online fractions per row (20).
         num_target_quantiles: :math:`N'`, target fractions per row (20).
@@ -94,6 +100,9 @@ class QuantileCostLoss(CostCriticLoss):
         quantile_floor: a lower clip of target and CVaR quantiles, or ``None`` (default).
         share_fractions: one draw of fractions per update for all batch rows instead of one
             per row (faster; see the module docstring).
+        fraction_key: the network's fraction input (``"quantile_fractions"``).
+        quantile_key: the entry the network writes (its first out key by default).
+        reduction: see :class:`~torchrl_safe.objectives.CostCriticLoss`.
     """
 
     cost_network: TensorDictModule
@@ -111,8 +120,11 @@ class QuantileCostLoss(CostCriticLoss):
         fractions: str = "uniform",
         quantile_floor: float | None = None,
         share_fractions: bool = False,
+        fraction_key="quantile_fractions",
+        quantile_key=None,
+        reduction: str | None = None,
     ):
-        super().__init__(gamma=gamma)
+        super().__init__(gamma=gamma, reduction=reduction)
         for name, value in (
             ("num_quantiles", num_quantiles),
             ("num_target_quantiles", num_target_quantiles),
@@ -124,11 +136,13 @@ class QuantileCostLoss(CostCriticLoss):
             raise ValueError(f"kappa={kappa} is not allowed: it must be >= 0.")
         if fractions not in FRACTION_MODES:
             raise ValueError(f"fractions={fractions!r} is not allowed; allowed: {', '.join(FRACTION_MODES)}.")
-        net = getattr(quantile_network, "module", None)
-        if not isinstance(net, QuantileCostNetwork):
+        in_keys = list(getattr(quantile_network, "in_keys", []))
+        out_keys = list(getattr(quantile_network, "out_keys", []))
+        if fraction_key not in in_keys or not out_keys:
             raise ValueError(
-                f"quantile_network must be a TensorDictModule around a QuantileCostNetwork, got "
-                f"{type(net).__name__}; build one with torchrl_safe.modules.build_quantile_cost_critic."
+                f"quantile_network reads {in_keys} and writes {out_keys}; QuantileCostLoss needs a TensorDictModule "
+                f"reading the fractions at fraction_key={fraction_key!r} and writing the quantiles "
+                f"(e.g. torchrl_safe.modules.build_quantile_cost_critic)."
             )
         self.num_quantiles = int(num_quantiles)
         self.num_target_quantiles = int(num_target_quantiles)
@@ -137,31 +151,48 @@ class QuantileCostLoss(CostCriticLoss):
         self.fractions = fractions
         self.quantile_floor = None if quantile_floor is None else float(quantile_floor)
         self.share_fractions = bool(share_fractions)
-        self.observation_key, self.action_in_key = quantile_network.in_keys[0], quantile_network.in_keys[1]
+        self.fraction_key = fraction_key
+        self.quantile_key = out_keys[0] if quantile_key is None else quantile_key
+        self._input_keys = [k for k in in_keys if k != fraction_key]
         self.convert_to_functional(quantile_network, "cost_network", create_target_params=True)
-        self._parts = net.compile_parts(("module",))
+        net = getattr(quantile_network, "module", None)
+        fast = (
+            type(net) is QuantileCostNetwork
+            and type(quantile_network) is TensorDictModule
+            and getattr(quantile_network, "_kwargs", None) is None
+            and len(in_keys) == 3 and in_keys[2] == fraction_key
+            and self.quantile_key == out_keys[0]
+        )
+        self._parts = net.compile_parts(("module",)) if fast else None
+        if fast:
+            self.num_constraints = _out_features(net.head)
 
     # -- pieces --------------------------------------------------------------------------
-    def _inputs(self, tensordict: TensorDictBase):
-        return tensordict.get(self.observation_key), tensordict.get(self.action_in_key)
+    def _generated_keys(self) -> tuple:
+        return (self.fraction_key,)
+
+    def _inputs(self, tensordict: TensorDictBase, action=None):
+        """The network's (observation, action) inputs in ``in_keys`` order, ``action`` replacing the action entry."""
+        key = self.tensor_keys.action
+        return [action if (action is not None and k == key) else tensordict.get(k) for k in self._input_keys]
 
     def _floor(self, z: torch.Tensor) -> torch.Tensor:
         return z if self.quantile_floor is None else z.clamp_min(self.quantile_floor)
 
-    def _draw(self, batch, num: int, device, kind: str):
+    def _draw(self, batch, num: int, like: torch.Tensor, kind: str):
         """Fractions ``[*B or 1s, num]``: ``kind`` is ``"online"``, ``"target"`` or ``"tail"``.
 
         Returns ``(tau, weights)``; ``weights`` is ``None`` for uniform fractions.
         """
         shape = ((1,) * len(batch) if self.share_fractions else tuple(batch)) + (num,)
         if self.fractions == "uniform":
-            return torch.rand(shape, device=device), None
-        w, right, mid = random_width_fractions(shape, device=device)
+            return torch.rand(shape, device=like.device, dtype=like.dtype), None
+        w, right, mid = random_width_fractions(shape, device=like.device, dtype=like.dtype)
         return (right if kind == "tail" else mid), w
 
-    def _tail(self, batch, device, alpha: float):
+    def _tail(self, batch, like, alpha: float):
         """Tail fractions for eq 4.4 and their averaging weights ``[..., K, 1]``."""
-        tau, w = self._draw(batch, self.num_cvar_quantiles, device, "tail")
+        tau, w = self._draw(batch, self.num_cvar_quantiles, like, "tail")
         tau = (1.0 - alpha) + alpha * tau
         if w is None:
             w = torch.full_like(tau, 1.0 / self.num_cvar_quantiles)
@@ -171,44 +202,94 @@ class QuantileCostLoss(CostCriticLoss):
         z = self._floor(self._parts.quantiles(parts_params, features, tau, embedding))
         return (w * z).sum(-2)
 
+    def _generic(self, tensordict: TensorDictBase, params, tau: torch.Tensor, action=None, detach=False):
+        """Quantiles ``[n, N, M]`` from any network, by keys."""
+        rows = tensordict.batch_size[0]
+        td = tensordict.select(*self._input_keys, strict=False)
+        if action is not None:
+            td.set(self.tensor_keys.action, action)
+        td.set(self.fraction_key, tau.expand(rows, tau.shape[-1]))
+        with (params.detach() if detach else params).to_module(self.cost_network):
+            z = self.cost_network(td).get(self.quantile_key)
+        if z.ndim != 3 or z.shape[:2] != (rows, tau.shape[-1]):
+            raise ValueError(
+                f"QuantileCostLoss: the network wrote {self.quantile_key!r} of shape {tuple(z.shape)} for fractions "
+                f"{(rows, tau.shape[-1])}; expected [n, N, M] (one quantile per fraction and constraint)."
+            )
+        return z
+
+    def _like(self, tensordict):
+        return tensordict.get(self._input_keys[0])
+
     def quantiles(self, tensordict: TensorDictBase, tau: torch.Tensor, target: bool = False) -> torch.Tensor:
         """Quantile values ``[*B, N, M]`` at the batch's ``(s, a)`` and fractions ``tau`` ``[*B, N]``."""
         params = self.target_cost_network_params if target else self.cost_network_params
+        if self._parts is None:
+            batch = tensordict.batch_size
+            flat = tensordict.reshape(-1)
+            z = self._generic(flat, params, tau.reshape(-1, tau.shape[-1]).expand(flat.batch_size[0], -1))
+            return z.reshape(*batch, *z.shape[1:])
         p = self._parts.params(params)
         return self._parts.quantiles(p, self._parts.features(p, *self._inputs(tensordict)), tau)
 
     def risk(self, tensordict: TensorDictBase, alpha: float, detach_params: bool = False) -> torch.Tensor:
         """Eq 4.4 at the batch's ``(s, a)``, a fresh draw of ``num_cvar_quantiles`` tail fractions."""
         alpha = _check_alpha(alpha)
+        if self._parts is None:
+            batch = tensordict.batch_size
+            flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
+            tau, w = self._tail(flat.batch_size, self._like(flat), alpha)
+            z = self._floor(self._generic(flat, self.cost_network_params, tau, detach=detach_params))
+            return (w.expand(z.shape[0], -1, -1) * z).sum(-2).reshape(*batch, z.shape[-1])
         p = self._parts.params(self.cost_network_params, detach=detach_params)
         features = self._parts.features(p, *self._inputs(tensordict))
-        tau, w = self._tail(features.shape[:-1], features.device, alpha)
+        tau, w = self._tail(features.shape[:-1], features, alpha)
         return self._cvar(p, features, tau, w)
 
-    def _loss(self, tensordict: TensorDictBase):
+    def _terms_fast(self, tensordict: TensorDictBase):
         parts = self._parts
         p = parts.params(self.cost_network_params)
-        observation, action = self._inputs(tensordict)
-        features = parts.features(p, observation, action)
+        features = parts.features(p, *self._inputs(tensordict))
         batch = features.shape[:-1]
-        device = features.device
-        tau, _ = self._draw(batch, self.num_quantiles, device, "online")
-        tau_next, target_weight = self._draw(batch, self.num_target_quantiles, device, "target")
-        z = parts.quantiles(p, features, tau)  # [*B, N, M]
+        tau, _ = self._draw(batch, self.num_quantiles, features, "online")
+        tau_next, target_weight = self._draw(batch, self.num_target_quantiles, features, "target")
+        z = parts.quantiles(p, features, tau)  # [n, N, M]
         with torch.no_grad():
             pt = parts.params(self.target_cost_network_params)
             next_td = tensordict.get("next")
             next_z = self._floor(parts.quantiles(pt, parts.features(pt, *self._inputs(next_td)), tau_next))
-            cost = self._cost(tensordict).unsqueeze(-2)  # [*B, 1, M]
-            not_done = self._not_done(tensordict).unsqueeze(-2)
-            target = cost + self.gamma * not_done * next_z  # [*B, N', M]
-        per = self._quantile_loss(z, target, tau, target_weight)  # [*B, M]
-        loss = weighted_mean(per.sum(-1, keepdim=True), self._sample_weight(tensordict))
-        out = TensorDict(
-            {"loss_cost": loss, "cost_value": z.detach().mean(), "cost_target": target.mean()},
-            [],
-        )
-        return out, p, features
+            target = self._target(tensordict, z, next_z)
+        return z, target, tau, target_weight, p, features
+
+    def _terms_generic(self, tensordict: TensorDictBase):
+        like = self._like(tensordict)
+        batch = tensordict.batch_size
+        tau, _ = self._draw(batch, self.num_quantiles, like, "online")
+        tau_next, target_weight = self._draw(batch, self.num_target_quantiles, like, "target")
+        z = self._generic(tensordict, self.cost_network_params, tau)
+        with torch.no_grad():
+            next_z = self._floor(self._generic(tensordict.get("next"), self.target_cost_network_params, tau_next))
+            target = self._target(tensordict, z, next_z)
+        return z, target, tau, target_weight
+
+    def _target(self, tensordict, z, next_z):
+        cost = self._cost(tensordict, z[:, 0]).unsqueeze(-2)  # [n, 1, M]
+        not_done = self._not_done(tensordict, z).unsqueeze(-2)
+        return cost + self.gamma * not_done * next_z  # [n, N', M]
+
+    def _finish(self, z, target, tau, target_weight):
+        if tau.shape[0] != z.shape[0]:
+            tau = tau.expand(z.shape[0], -1)
+            if target_weight is not None:
+                target_weight = target_weight.expand(z.shape[0], -1)
+        per = self._quantile_loss(z, target, tau, target_weight).sum(-1)  # [n]
+        stats = {"cost_value": z.detach().mean(), "cost_target": target.mean()}
+        return {"loss_cost": per}, stats
+
+    def terms(self, tensordict: TensorDictBase):
+        if self._parts is None:
+            return self._finish(*self._terms_generic(tensordict))
+        return self._finish(*self._terms_fast(tensordict)[:4])
 
     def _quantile_loss(self, z, target, tau, target_weight) -> torch.Tensor:
         r"""Eq 4.3 per row and constraint, ``[*B, M]``, from ``z`` ``[*B, N, M]`` and ``target`` ``[*B, N', M]``.
@@ -232,17 +313,24 @@ class QuantileCostLoss(CostCriticLoss):
             weight = weight * (target_weight / self.num_quantiles).unsqueeze(-2).unsqueeze(-1)
         return (weight * elementwise).sum((-3, -2))
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._loss(tensordict)[0]
-
-    def loss_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
+    def terms_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
         alpha = _check_alpha(alpha)
-        out, p, features = self._loss(tensordict)
+        if self._parts is None:
+            z, target, tau, target_weight = self._terms_generic(tensordict)
+            losses, stats = self._finish(z, target, tau, target_weight)
+            tau_tail, w = self._tail(tensordict.batch_size, z, alpha)
+            params = self.cost_network_params
+            with torch.no_grad():
+                risk_buffer = (w * self._floor(self._generic(tensordict, params, tau_tail))).sum(-2)
+            risk_pi = (w * self._floor(self._generic(tensordict, params, tau_tail, policy_action, True))).sum(-2)
+            return losses, stats, risk_buffer, risk_pi
+        z, target, tau, target_weight, p, features = self._terms_fast(tensordict)
+        losses, stats = self._finish(z, target, tau, target_weight)
         detached = tuple([t.detach() for t in group] for group in p)
-        tau, w = self._tail(features.shape[:-1], features.device, alpha)
+        tau, w = self._tail(features.shape[:-1], features, alpha)
         with torch.no_grad():
             embedding = self._parts.embed(detached, tau)  # shared by both estimates
             risk_buffer = self._cvar(detached, features.detach(), tau, w, embedding)
-        pi_features = self._parts.features(detached, tensordict.get(self.observation_key), policy_action)
+        pi_features = self._parts.features(detached, *self._inputs(tensordict, policy_action))
         risk_pi = self._cvar(detached, pi_features, tau, w, embedding)
-        return out, risk_buffer, risk_pi
+        return losses, stats, risk_buffer, risk_pi
