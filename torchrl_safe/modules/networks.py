@@ -7,6 +7,7 @@ from typing import Sequence
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.data import Bounded, Composite
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
@@ -48,7 +49,8 @@ def build_tanh_normal_actor(
     r"""A tanh-squashed Gaussian actor :math:`a = \mathrm{tanh}(\mu + \sigma \epsilon)`, rescaled to the bounds.
 
     ``log_prob`` includes the tanh change-of-variables correction. The actor writes
-    ``loc``, ``scale``, ``action_key`` and ``action_log_prob``.
+    ``loc``, ``scale``, ``action_key`` and ``action_log_prob``; its ``spec`` holds the bounded
+    action (so ``target_entropy="auto"`` of the losses reads the action size from it).
     """
     net = MLP(
         in_features=observation_dim,
@@ -59,14 +61,18 @@ def build_tanh_normal_actor(
     module = TensorDictModule(
         nn.Sequential(net, ClampedGaussianParams()), in_keys=[in_key], out_keys=["loc", "scale"]
     )
+    low = torch.as_tensor(action_low, dtype=torch.float32)
+    high = torch.as_tensor(action_high, dtype=torch.float32)
+    spec = Composite({action_key: Bounded(low.expand(action_dim), high.expand(action_dim), shape=(action_dim,))})
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
         out_keys=[action_key],
+        spec=spec,
         distribution_class=TanhNormal,
         distribution_kwargs={
-            "low": torch.as_tensor(action_low, dtype=torch.float32),
-            "high": torch.as_tensor(action_high, dtype=torch.float32),
+            "low": low,
+            "high": high,
             "tanh_loc": False,
         },
         return_log_prob=True,

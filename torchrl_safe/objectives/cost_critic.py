@@ -225,6 +225,8 @@ class CostCriticLoss(LossModule):
     # -- contract --------------------------------------------------------------------
     num_constraints: int | None = None
     """``M`` when it can be read from the network (the library's builders), else ``None``."""
+    stat_keys: tuple = ("cost_value", "cost_target")
+    """The statistics (beside ``loss_cost``) the critic adds to an actor loss's output."""
 
     def risk(self, tensordict: TensorDictBase, alpha: float, detach_params: bool = False) -> torch.Tensor:
         r"""Return :math:`\Gamma(s, a, \alpha)`, shaped like the cost, at the batch's ``(s, a)``.
@@ -307,7 +309,7 @@ class CostCriticLoss(LossModule):
 
     @property
     def out_keys(self):
-        return ["loss_cost"]
+        return ["loss_cost"] if self.reduction == "none" else ["loss_cost", *self.stat_keys]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._in_keys = None

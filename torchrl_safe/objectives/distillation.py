@@ -106,6 +106,9 @@ class DistillationLoss(WCSACLoss):
         self.register_buffer("progress", torch.zeros(()))
         self._in_keys = None
 
+    def _extra_out_keys(self) -> list:
+        return ["kl_weight", "importance_ratio"] + ([] if self.regularization == "none" else ["guide_log_prob"])
+
     def _extra_in_keys(self) -> list:
         return [] if getattr(self, "regularization", "sagui") == "none" else [self.tensor_keys.guide_log_prob]
 
@@ -167,5 +170,5 @@ class DistillationLoss(WCSACLoss):
         out["kl_weight"] = self.kl_weight
         if self.regularization != "none":
             out["guide_log_prob"] = self._guide_reward(rows.td).mean().detach()
-        if rows.sample_weight is not None:
-            out["importance_ratio"] = rows.sample_weight.mean().detach()
+        ratio = rows.sample_weight
+        out["importance_ratio"] = ratio.mean().detach() if ratio is not None else torch.ones_like(self.kl_weight)

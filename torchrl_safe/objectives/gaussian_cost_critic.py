@@ -58,6 +58,7 @@ class GaussianCostLoss(CostCriticLoss):
     cost_network: TensorDictModule
     cost_network_params: TensorDict
     target_cost_network_params: TensorDict
+    stat_keys = ("cost_mean_error", "cost_variance_error", "cost_value", "cost_variance", "cost_target")
 
     def __init__(
         self,

@@ -360,6 +360,9 @@ class WCSACLoss(LossModule):
     def _extra_in_keys(self) -> list:
         return []
 
+    def _extra_out_keys(self) -> list:
+        return []
+
     @property
     def in_keys(self):
         if self._in_keys is None:
@@ -373,23 +376,34 @@ class WCSACLoss(LossModule):
     @property
     def out_keys(self):
         if getattr(self, "_out_keys", None) is None:
-            return list(LOSS_KEYS) if self.reduction == "none" else [*LOSS_KEYS, *STAT_KEYS]
+            if self.reduction == "none":
+                return list(LOSS_KEYS)
+            return [*LOSS_KEYS, *STAT_KEYS, *self.cost_critic.stat_keys, *self._extra_out_keys()]
         return self._out_keys
 
     @out_keys.setter
     def out_keys(self, values):
         self._out_keys = values
 
+    def _owner_of(self, network_name: str):
+        try:
+            getattr(self, network_name)
+            return self
+        except AttributeError:
+            return self.cost_critic
+
     def get_stateful_net(self, network_name: str, copy: bool | None = None):
         """As ``LossModule.get_stateful_net``; ``"cost_network"`` (and other critic networks) come from the critic."""
-        if network_name not in self._modules and network_name in self.cost_critic._modules:
-            return self.cost_critic.get_stateful_net(network_name, copy)
-        return super().get_stateful_net(network_name, copy)
+        owner = self._owner_of(network_name)
+        if owner is self:
+            return super().get_stateful_net(network_name, copy)
+        return owner.get_stateful_net(network_name, copy)
 
     def from_stateful_net(self, network_name: str, stateful_net: nn.Module):
-        if network_name not in self._modules and network_name in self.cost_critic._modules:
-            return self.cost_critic.from_stateful_net(network_name, stateful_net)
-        return super().from_stateful_net(network_name, stateful_net)
+        owner = self._owner_of(network_name)
+        if owner is self:
+            return super().from_stateful_net(network_name, stateful_net)
+        return owner.from_stateful_net(network_name, stateful_net)
 
     # -- weights ---------------------------------------------------------------------
     @property
