@@ -150,10 +150,12 @@ def test_a_critic_not_reading_the_action_key_is_refused():
 
 # -- 2. any leading batch shape ----------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", CRITICS)
-@pytest.mark.parametrize("shape", [(3, 4), (2, 6), (2, 3, 2)])
-def test_batch_shapes_equal_the_flattened_batch(kind, shape):
-    loss = make_loss(kind)
+@pytest.mark.parametrize("shape", [(3, 4), (2, 6), (2, 3, 2), (12, 1)])
+@pytest.mark.parametrize("cls", [WCSACLoss, DistillationLoss])
+def test_batch_shapes_equal_the_flattened_batch(kind, shape, cls):
+    loss = make_loss(kind, cls=cls)
     flat = make_data()
+    flat["importance_ratio"] = flat["sample_weight"]
     nd = flat.reshape(*shape)
     out_flat, out_nd = run(loss, flat), run(loss, nd)
     assert_same(out_flat, out_nd)
@@ -230,17 +232,21 @@ def test_a_missing_key_is_named(key):
 
 # -- 4. torchrl 0.15 conventions: masks, priority weights, td_error, reductions ----------------------------
 @pytest.mark.parametrize("kind", CRITICS)
-def test_collector_mask_excludes_padding(kind):
-    loss = make_loss(kind)
+@pytest.mark.parametrize("cls", [WCSACLoss, DistillationLoss])
+def test_collector_mask_excludes_padding(kind, cls):
+    loss = make_loss(kind, cls=cls)
     td = make_data()
+    td["importance_ratio"] = td["sample_weight"]
     mask = torch.ones(B, 1, dtype=torch.bool)
     mask[-4:] = False
     padded = td.clone()
     padded["next", "reward"][-4:] = 1e9
     padded["observation"][-4:] = 1e4
     padded["next", "cost"][-4:] = 1e6
+    padded["guide_log_prob"][-4:] = -1e9
     padded["collector", "mask"] = mask
-    assert_same(run(loss, td[:-4]), run(loss, padded))
+    keys = LOSSES + (("kl_weight", "guide_log_prob", "importance_ratio") if cls is DistillationLoss else ())
+    assert_same(run(loss, td[:-4]), run(loss, padded), keys=keys)
     assert padded["td_error"].shape == (B,) and (padded["td_error"][-4:] == 0).all()
 
 
@@ -279,6 +285,18 @@ def test_reductions(kind):
         assert torch.allclose(total[key], none[key].sum(), rtol=1e-5, atol=1e-6), key
     with pytest.raises(ValueError, match="reduction"):
         make_loss(kind, reduction="max")
+
+
+def test_sac_lag_loss_is_wcsac_with_the_expected_critic_on_nd_batches():
+    from torchrl_safe.objectives import SACLagLoss
+
+    torch.manual_seed(0)
+    actor = build_tanh_normal_actor(OBS, ACT, -1.0, 1.0, HID)
+    qnet = build_state_action_critic(OBS, ACT, HID)
+    cnet = build_state_action_critic(OBS, ACT, HID, out_key="cost_value")
+    loss = SACLagLoss(actor, qnet, cnet, cost_limit=0.3)
+    flat = make_data()
+    assert_same(run(loss, flat), run(loss, flat.reshape(4, 3)))
 
 
 def test_reduction_none_keeps_the_batch_shape():

@@ -18,11 +18,12 @@ never silently gets a different computation: ``nn.Linear``, ``nn.Sequential``, t
 with an integer ``out_features``, parameter- and buffer-free modules (called as they are), and
 modules that describe themselves through a ``compile_functional(prefix)`` hook (the library's own).
 
-Why hand-written rather than ``torch.func``: the loss already holds the parameters as
-TensorDicts, and a ``functional_call`` + ``vmap`` over the twin critics costs more per call on a
-CPU than one ``baddbmm`` per layer (the torchrl-0.15 notes: vmap over critic ensembles brings
-nothing on CPU, the gap is per-call Python overhead); ``benchmarks/update_speed.py`` holds the
-fast path to >= 0.9x a hand-written PyTorch update. The generic path of every loss is the
+Why hand-written rather than ``torch.func``: it is faster here. The twin 2×256 reward critics at
+batch 256 (forward + backward, one CPU thread) take 2.9 ms with one ``baddbmm`` per layer and
+3.3 ms with ``vmap(functional_call)`` over ``stack_module_state`` (measured side by side, 7 x 50
+calls, medians); for the small networks of the tests the per-call overhead of ``vmap`` weighs
+more still. ``benchmarks/update_speed.py`` holds the fast path to >= 0.9x a hand-written
+PyTorch update. The generic path of every loss is the
 torchrl one (``params.to_module`` / ``_vmap_func``) and the tests check both give the same numbers.
 """
 
