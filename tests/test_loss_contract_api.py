@@ -265,3 +265,31 @@ def test_readme_loss_snippet_runs():
     snippet = [b for b in blocks if "SACLagLoss(actor" in b]
     assert len(snippet) == 1
     exec(compile(snippet[0], "README.md", "exec"), {})
+
+
+def test_distillation_keyword_call():
+    from torchrl_safe.objectives import DistillationLoss
+
+    loss = make_loss("iqn", cls=DistillationLoss)
+    td = make_data(weights=False)
+    ref = run(loss, td.clone())
+    assert "guide_log_prob" in loss.in_keys
+    kwargs = {"_".join(k) if isinstance(k, tuple) else k: td.get(k) for k in loss.in_keys}
+    torch.manual_seed(7)
+    values = dict(zip(loss.out_keys, loss(**kwargs)))
+    for key in LOSSES + ("kl_weight", "guide_log_prob"):
+        assert torch.allclose(values[key], ref[key]), key
+
+
+@pytest.mark.parametrize("kind", CRITICS)
+def test_a_single_transition_without_batch_dims(kind):
+    loss = make_loss(kind)
+    td = make_data()
+    one = td[0]
+    assert one.batch_size == ()
+    out = run(loss, one.clone())
+    ref = run(loss, td[:1])
+    for key in LOSSES:
+        assert torch.allclose(out[key], ref[key], atol=1e-6), key
+    none = run(make_loss(kind, reduction="none"), one)
+    assert none["loss_actor"].shape == () and one["td_error"].shape == ()
