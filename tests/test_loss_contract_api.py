@@ -293,3 +293,34 @@ def test_a_single_transition_without_batch_dims(kind):
         assert torch.allclose(out[key], ref[key], atol=1e-6), key
     none = run(make_loss(kind, reduction="none"), one)
     assert none["loss_actor"].shape == () and one["td_error"].shape == ()
+
+
+def test_action_spec_loss_function_and_scalar_output_mode():
+    from torchrl.data import Bounded
+
+    torch.manual_seed(0)
+    loss = WCSACLoss(functional_actor_free(), _generic_qvalue(), make_critic("expected"), 0.3,
+                     action_spec=Bounded(-1.0, 1.0, shape=(3,)))
+    assert loss.target_entropy == -3
+    td = make_data()
+    l2 = run(make_loss("expected"), td)["loss_qvalue"]
+    l1 = run(make_loss("expected", loss_function="l1"), td)["loss_qvalue"]
+    assert not torch.allclose(l1, l2)
+    with pytest.raises(ValueError, match="loss_function"):
+        make_loss("expected", loss_function="huber2")
+    out = run(make_loss("expected", reduction="none", scalar_output_mode="non_tensor"), td)
+    assert out["loss_actor"].shape == (B,) and float(out.get_non_tensor("entropy_weight")) > 0
+
+
+@pytest.mark.parametrize("kind", CRITICS)
+def test_reset_parameters_and_from_stateful_net(kind):
+    loss = make_loss(kind)
+    before = {k: v.clone() for k, v in loss.state_dict().items()}
+    net = loss.get_stateful_net("cost_network")
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+    loss.from_stateful_net("cost_network", net)
+    assert all((p == 0).all() for p in loss.cost_critic.cost_network_params.values(True, True))
+    loss.load_state_dict(before)
+    assert all(torch.equal(v, loss.state_dict()[k]) for k, v in before.items())

@@ -73,6 +73,11 @@ from torchrl_safe.objectives.cost_critic import (
 
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_cost", "loss_entropy", "loss_safety")
 STAT_KEYS = ("entropy_weight", "safety_weight", "risk", "cost_limit", "entropy", "reward_value")
+_DISTANCES = {
+    "l2": lambda e: 0.5 * e.pow(2),
+    "smooth_l1": lambda e: nn.functional.smooth_l1_loss(e, torch.zeros_like(e), reduction="none"),
+    "l1": lambda e: e.abs(),
+}
 # keys a cost critic shares with the actor loss (the actor loss's names win, see set_keys)
 _SHARED_KEYS = ("action", "cost", "terminated", "done", "sample_weight", "priority_weight")
 
@@ -118,6 +123,11 @@ class WCSACLoss(LossModule):
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per-row losses in the input's
             batch shape; masked rows 0; the scalar statistics are left out, as ``SACLoss`` does).
         deactivate_vmap: run the generic path's reward-critic ensemble with a loop instead of ``vmap``.
+        action_spec: the action spec, for ``target_entropy="auto"`` (as ``SACLoss``'s ``action_spec``).
+        loss_function: the reward critics' distance: ``"l2"`` (default, :math:`\tfrac12(Q - y)^2` of
+            eq 2.8 as published; ``SACLoss``'s ``"l2"`` has no ½), ``"smooth_l1"`` or ``"l1"``.
+        scalar_output_mode: with ``reduction="none"``, ``"exclude"`` (default) leaves the scalar
+            statistics out, ``"non_tensor"`` adds them as non-tensor entries (as ``SACLoss``).
 
     Speed: when the actor is a tanh-Gaussian ``ProbabilisticActor`` over an MLP and the reward
     critic an MLP ``ValueOperator`` (recognised by exact class, see
@@ -187,8 +197,17 @@ class WCSACLoss(LossModule):
         action_dim: int | None = None,
         reduction: str | None = None,
         deactivate_vmap: bool = False,
+        action_spec=None,
+        loss_function: str = "l2",
+        scalar_output_mode: str | None = None,
     ):
         super().__init__()
+        if loss_function not in _DISTANCES:
+            raise ValueError(f"loss_function={loss_function!r} is not allowed; allowed: {', '.join(_DISTANCES)}.")
+        if scalar_output_mode not in (None, "exclude", "non_tensor"):
+            raise ValueError(f"scalar_output_mode={scalar_output_mode!r} is not allowed; allowed: exclude, non_tensor.")
+        self.loss_function = loss_function
+        self.scalar_output_mode = scalar_output_mode or "exclude"
         if not 0.0 < alpha <= 1.0:
             raise ValueError(f"alpha={alpha} is not allowed: the risk level must lie in (0, 1].")
         if not 0.0 < gamma <= 1.0:
@@ -242,8 +261,10 @@ class WCSACLoss(LossModule):
 
         self._auto_target_entropy = False
         if target_entropy == "auto":
+            if action_dim is None and action_spec is not None:
+                action_dim = self._action_dim_from_spec(action_spec)
             if action_dim is None:
-                action_dim = self._action_dim_from_spec(actor_network)
+                action_dim = self._action_dim_from_spec(getattr(actor_network, "spec", None))
             if action_dim is None:  # resolved from the first sampled action
                 self._auto_target_entropy = True
                 target_entropy = float("nan")
@@ -269,14 +290,18 @@ class WCSACLoss(LossModule):
             )
         return limit
 
-    def _action_dim_from_spec(self, actor_network) -> int | None:
-        spec = getattr(actor_network, "spec", None)
+    def _action_dim_from_spec(self, spec) -> int | None:
         if spec is None:
             return None
-        try:
-            action_spec = spec.get(self.tensor_keys.action, None)
-        except (KeyError, AttributeError):
-            action_spec = None
+        from torchrl.data import Composite
+
+        if not isinstance(spec, Composite):
+            action_spec = spec
+        else:
+            try:
+                action_spec = spec.get(self.tensor_keys.action, None)
+            except (KeyError, AttributeError):
+                action_spec = None
         if action_spec is None or not action_spec.shape:
             return None
         return int(action_spec.shape[-1])
@@ -513,7 +538,7 @@ class WCSACLoss(LossModule):
             target = self._reward(td) + self.gamma * not_done * (next_q - beta * next_log_prob)
         q = self._q_values(td, self.qvalue_network_params)  # [E, n, 1]
         error = q - target.unsqueeze(0)
-        qvalue_rows = 0.5 * error.pow(2).sum(0).reshape(n)
+        qvalue_rows = _DISTANCES[self.loss_function](error).sum(0).reshape(n)
         td_error = error.detach().abs().amax(0).reshape(n)
 
         # Actor sample (eq 3.13) and the cost critic: its own loss given the same next
@@ -557,7 +582,12 @@ class WCSACLoss(LossModule):
         }
         tensordict.set(keys.priority, rows.scatter(td_error))
         if reduction == "none":
-            return TensorDict(out, rows.batch_size)
+            td_out = TensorDict(out, rows.batch_size)
+            if self.scalar_output_mode == "non_tensor":
+                for key, value in (("entropy_weight", self.entropy_weight), ("safety_weight", omega.mean()),
+                                   ("entropy", -log_prob.mean())):
+                    td_out.set_non_tensor(key, value.detach())
+            return td_out
         out.update(
             entropy_weight=self.entropy_weight.detach(),
             safety_weight=omega.mean(),
