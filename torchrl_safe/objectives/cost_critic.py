@@ -3,9 +3,9 @@ r"""Cost critics: the interface every safety critic implements, and the expected
 A cost critic is a :class:`~torchrl.objectives.LossModule` that owns its network(s) and
 target parameters and offers two things to an actor loss:
 
-* ``forward(tensordict)`` -- its own temporal-difference loss (``"loss_cost"``), given a
-  batch of transitions in which the next action :math:`a' \sim \pi(\cdot|s')` has been
-  written at ``("next", action_key)``;
+* ``terms(tensordict)`` -- its own temporal-difference loss per row (``"loss_cost"``, unreduced),
+  given a flat batch of transitions in which the next action :math:`a' \sim \pi(\cdot|s')` has
+  been written at ``("next", action_key)``; ``forward`` is the same loss reduced, on any batch;
 * ``risk(tensordict, alpha)`` -- the risk measure :math:`\Gamma_\pi(s, a, \alpha)` of the
   cost-return at the batch's ``(s, a)``: the CVaR at level ``alpha`` (def 3.2), which is the
   expected cost :math:`Q^c_\pi(s, a)` at ``alpha = 1``.
@@ -16,12 +16,11 @@ WCSAC-GS (section 3.3) and the quantile critic WCSAC-IQN (section 4.2).
 
 Costs are shaped ``[*B, M]`` for ``M`` constraints; so are the critic outputs and ``risk``.
 
-An actor loss that needs the critic loss, :math:`\Gamma` at the buffer actions and
-:math:`\Gamma` at the policy's actions calls :meth:`CostCriticLoss.loss_and_risks`, which
-critics may override to share work between the three (the default calls ``forward`` and
-``risk`` twice). Inside :class:`~torchrl_safe.objectives.WCSACLoss` the critic is asked for
-*per-sample* terms instead (:meth:`CostCriticLoss.terms_and_risks`) so that the actor loss
-applies one reduction, one mask and one set of weights to every loss.
+An actor loss that needs the critic's per-row loss, :math:`\Gamma` at the buffer actions and
+:math:`\Gamma` at the policy's actions calls :meth:`CostCriticLoss.terms_and_risks`, which
+critics override to share work between the three (the default calls ``terms`` and ``risk``
+twice); the actor loss then applies one reduction, one mask and one set of weights to every
+loss. :meth:`CostCriticLoss.loss_and_risks` is the same with the critic's own reduction.
 
 The torchrl conventions (shared with ``WCSACLoss``, and those of torchrl's ``SACLoss``):
 
