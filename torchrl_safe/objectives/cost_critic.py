@@ -71,6 +71,11 @@ def check_reduction(reduction: str | None) -> str:
     return reduction
 
 
+def row_mean(x: torch.Tensor) -> torch.Tensor:
+    """Mean over the last (constraint) dimension; a view when there is one constraint."""
+    return x.squeeze(-1) if x.shape[-1] == 1 else x.mean(-1)
+
+
 def _key_name(key) -> str:
     return repr(key if isinstance(key, str) else tuple(key))
 
@@ -257,8 +262,12 @@ class CostCriticLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rows = flatten_rows(self, tensordict, type(self).__name__)
-        self._check_network_keys(rows.td)
-        losses, stats = self.terms(rows.td)
+        self._check_action_key()
+        try:
+            losses, stats = self.terms(rows.td)
+        except Exception:
+            self._check_network_keys(rows.td)  # a missing entry gets a KeyError naming it
+            raise
         return self._output(rows, losses, stats, self.reduction)
 
     def _output(self, rows: RowBatch, losses: dict, stats: dict, reduction: str):
@@ -271,8 +280,12 @@ class CostCriticLoss(LossModule):
     def loss_and_risks(self, tensordict: TensorDictBase, policy_action: torch.Tensor, alpha: float):
         """``(forward(td), risk(td, alpha), risk(td with policy_action, alpha, detach_params=True))`` on a 1-d batch."""
         rows = flatten_rows(self, tensordict, type(self).__name__)
-        self._check_network_keys(rows.td)
-        losses, stats, risk_buffer, risk_pi = self.terms_and_risks(rows.td, policy_action, alpha)
+        self._check_action_key()
+        try:
+            losses, stats, risk_buffer, risk_pi = self.terms_and_risks(rows.td, policy_action, alpha)
+        except Exception:
+            self._check_network_keys(rows.td)
+            raise
         return self._output(rows, losses, stats, self.reduction), risk_buffer, risk_pi
 
     def _policy_td(self, tensordict: TensorDictBase, policy_action: torch.Tensor) -> TensorDictBase:
@@ -312,17 +325,27 @@ class CostCriticLoss(LossModule):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._in_keys = None
+        self._action_key_checked = None
 
-    def _check_network_keys(self, tensordict: TensorDictBase) -> None:
-        """The network must read the loss's action key, and every entry it reads must be there."""
+    _action_key_checked = None
+
+    def _check_action_key(self) -> None:
+        """The network must read the loss's action key (checked once per key setting)."""
         keys = self.tensor_keys
-        owner = type(self).__name__
+        if self._action_key_checked == keys.action:
+            return
         if keys.action not in self.network_in_keys:
             raise ValueError(
-                f"{owner}: the loss's action key {keys.action!r} is not read by the cost network (in_keys "
-                f"{self.network_in_keys}), so the policy's actions would never reach it; build the network "
-                f"with that key or call set_keys(action=...)."
+                f"{type(self).__name__}: the loss's action key {keys.action!r} is not read by the cost network "
+                f"(in_keys {self.network_in_keys}), so the policy's actions would never reach it; build the "
+                f"network with that key or call set_keys(action=...)."
             )
+        self._action_key_checked = keys.action
+
+    def _check_network_keys(self, tensordict: TensorDictBase) -> None:
+        """Every entry the network reads must be there (run when a forward fails, to name the missing one)."""
+        owner = type(self).__name__
+        self._check_action_key()
         for key in self.network_in_keys:
             if key in self._generated_keys():
                 continue
@@ -423,7 +446,7 @@ class ExpectedCostLoss(CostCriticLoss):
         with torch.no_grad():
             next_q = self._value(tensordict.get("next"), self.target_cost_network_params)
             target = self._cost(tensordict, q) + self.gamma * self._not_done(tensordict, q) * next_q
-        per = 0.5 * (q - target).pow(2).mean(-1)
+        per = row_mean(0.5 * (q - target).pow(2))
         return {"loss_cost": per}, {"cost_value": q.detach().mean(), "cost_target": target.mean()}, q
 
     def terms(self, tensordict: TensorDictBase):

@@ -33,7 +33,7 @@ from tensordict.nn import TensorDictModule
 
 from torchrl_safe.modules.functional import functional_network
 from torchrl_safe.modules.risk import gaussian_cvar
-from torchrl_safe.objectives.cost_critic import CostCriticLoss, _out_features
+from torchrl_safe.objectives.cost_critic import CostCriticLoss, _out_features, row_mean
 
 
 class GaussianCostLoss(CostCriticLoss):
@@ -124,8 +124,8 @@ class GaussianCostLoss(CostCriticLoss):
     def _terms(self, tensordict: TensorDictBase):
         mean, var = self._mean_var(tensordict, self.cost_network_params)
         target_mean, target_var = self.targets(tensordict, mean)
-        loss_mean = (0.5 * (mean - target_mean).pow(2)).mean(-1)
-        loss_var = (0.5 * (var + target_var - 2.0 * (var * target_var).sqrt())).mean(-1)
+        loss_mean = row_mean(0.5 * (mean - target_mean).pow(2))
+        loss_var = row_mean(0.5 * (var + target_var - 2.0 * (var * target_var).sqrt()))
         losses = {
             "loss_cost": loss_mean + loss_var,
             "cost_mean_error": loss_mean.detach(),

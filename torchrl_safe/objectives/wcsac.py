@@ -452,21 +452,28 @@ class WCSACLoss(LossModule):
         return groups
 
     # -- input checks ----------------------------------------------------------------
+    def _check_action_key(self) -> None:
+        """The reward critic and the cost critic must read the action key (checked once per key setting)."""
+        keys = self.tensor_keys
+        if self._required_keys is not None:
+            return
+        if keys.action not in self.qvalue_network.in_keys:
+            raise ValueError(
+                f"{type(self).__name__}: the loss's action key {keys.action!r} is not read by the reward critic "
+                f"(in_keys {list(self.qvalue_network.in_keys)}); build it with that key or call set_keys(action=...)."
+            )
+        self.cost_critic._check_action_key()
+        skip = {("next", keys.done), ("next", keys.action)}
+        self._required_keys = [k for k in self.in_keys if k not in skip]
+
     def _check_inputs(self, tensordict: TensorDictBase) -> None:
-        """Every entry the loss and its networks read is there (a KeyError names the missing one)."""
-        required = self._required_keys
-        if required is None:
-            keys = self.tensor_keys
-            owner = type(self).__name__
-            if keys.action not in self.qvalue_network.in_keys:
-                raise ValueError(
-                    f"{owner}: the loss's action key {keys.action!r} is not read by the reward critic (in_keys "
-                    f"{list(self.qvalue_network.in_keys)}); build it with that key or call set_keys(action=...)."
-                )
-            skip = {("next", keys.done), ("next", keys.action)}
-            required = self._required_keys = [k for k in self.in_keys if k not in skip]
+        """Every entry the loss and its networks read is there (a KeyError names the missing one).
+
+        Run when a forward fails, so that the happy path pays nothing for it.
+        """
+        self._check_action_key()
         owner = type(self).__name__
-        for key in required:
+        for key in self._required_keys:
             if tensordict.get(key, None) is None:
                 require(tensordict, key, owner)
 
@@ -519,9 +526,16 @@ class WCSACLoss(LossModule):
     # -- forward -----------------------------------------------------------------------
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_action_key()
+        try:
+            return self._forward(tensordict)
+        except Exception:
+            self._check_inputs(tensordict)  # a missing entry gets a KeyError naming it
+            raise
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
         owner = type(self).__name__
-        self._check_inputs(tensordict)
         rows = flatten_rows(self, tensordict, owner)
         td, n, reduction = rows.td, rows.rows, self.reduction
         beta = self._target_entropy_weight()
@@ -550,7 +564,6 @@ class WCSACLoss(LossModule):
         critic = self.cost_critic
         critic_td = td.copy()
         critic_td.set("next", next_td)
-        critic._check_network_keys(critic_td)
         cost_losses, cost_stats, risk_buffer, risk_pi = critic.terms_and_risks(critic_td, action, self.alpha)
         if risk_buffer.shape[-1] != self.cost_limit.numel():
             raise ValueError(
