@@ -43,7 +43,13 @@ follow: ``set_keys``, batch shapes, masks, ``priority_weight``/``td_error``, ``r
 * ``td_error`` is the reward critics' :math:`\max_i |Q_i - y|`, as ``SACLoss`` writes it (the cost
   critic's error is not included);
 * ``sample_weight`` (importance ratios, eq 5.8) scales the critic and actor rows with a plain
-  mean, ``priority_weight`` every loss's rows with ``SACLoss``'s ``sum(w l) / sum(w)``.
+  mean, ``priority_weight`` every loss's rows with ``SACLoss``'s ``sum(w l) / sum(w)``;
+* ``loss_function="l2"`` is :math:`\tfrac12 (Q - y)^2` (eq 2.8 as published; ``SACLoss``'s has no ½).
+
+Not supported (and why): TD(1)/TD(:math:`\lambda`) targets (the Gaussian and quantile critics'
+targets are one-step distributional backups, eq 3.5-3.6 and 4.1); ``skip_done_states`` (truncated
+rows still bootstrap, and the cost critic needs :math:`a'` on every row); SAC v1's value network;
+several action keys; entropy-weight clamps. The keyword call reads ``in_keys`` only (no weights).
 """
 
 from __future__ import annotations
