@@ -40,6 +40,7 @@ from torchrl_safe.modules import (  # noqa: E402
     save_policy,
 )
 from torchrl_safe.objectives import TABLE_6_1, CEMLoss, KNNTrustRegion, MEPOLLoss, mean_episode_cost  # noqa: E402
+from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     Checkpointer,
     ConfigError,
@@ -294,6 +295,7 @@ def run_exploration(cfg: dict, run_dir) -> dict:
 
 
 @hydra.main(config_path="../conf", config_name="cem", version_base="1.3")
+@exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     try:
         plain = resolve_config(cfg)

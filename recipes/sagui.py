@@ -49,6 +49,7 @@ from torchrl_safe.modules import (  # noqa: E402
 from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
 from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
+from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,
@@ -358,6 +359,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
 
 
 @hydra.main(config_path="../conf", config_name="sagui", version_base="1.3")
+@exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     try:
         validate_sagui_config(cfg)

@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from torchrl_safe.modules import collection_policy, save_policy  # noqa: E402
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
+from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,
@@ -46,6 +47,7 @@ from torchrl_safe.evaluation import format_metrics_table  # noqa: E402
 
 
 @hydra.main(config_path="../conf", config_name="wcsac", version_base="1.3")
+@exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     # 1. Check every setting before any work starts.
     try:

@@ -25,6 +25,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe.objectives.cem import CEMLoss, KNNTrustRegion, mean_episode_cost
+from torchrl_safe.training.guard import FiniteGuard, check_values
 
 
 @dataclass
@@ -67,6 +68,8 @@ class CEMTrainer:
         self.epoch = 0
         self.frames = 0
         self.history: list[dict] = []
+        # Stops at the first epoch with a non-finite metric or weight (torchrl_safe.training.guard).
+        self.guard = FiniteGuard(self.loss, lambda: getattr(self.checkpointer, "path", None), check_grads=False)
 
     # -- data ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -103,6 +106,12 @@ class CEMTrainer:
         self.history.append(metrics)
         return metrics
 
+    def _check_finite(self, metrics: dict) -> None:
+        """Stop at an epoch whose metrics or weights are NaN/inf (MEPOL's value_loss is NaN by design)."""
+        checked = {k: v for k, v in metrics.items() if self.loss.uses_cost or k != "value_loss"}
+        check_values(checked, self.guard, self.frames, self.epoch)
+        self.guard.check_weights(self.frames, self.epoch, "epoch")
+
     # -- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
         state = {
@@ -137,6 +146,7 @@ class CEMTrainer:
             self.load_state_dict(self.checkpointer.load())
         while self.epoch < epochs:
             m = self.run_epoch()
+            self._check_finite(m)
             if self.log is not None:
                 self.log(self.frames, m)
             if self.progress and (self.epoch % self.print_every == 0 or self.epoch == epochs):

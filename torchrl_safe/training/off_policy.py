@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from torchrl_safe.conventions import EPISODE_COST_KEY
 from torchrl_safe.training.checkpoint import Checkpointer
+from torchrl_safe.training.guard import FiniteGuard
 from torchrl_safe.training.run_log import RunLogger
 
 
@@ -96,6 +97,8 @@ class OffPolicyTrainer:
 
     def __post_init__(self):
         self.checkpointer = Checkpointer(self.run_dir)
+        # Stops at the first non-finite loss, gradient or weight (see torchrl_safe.training.guard).
+        self.guard = FiniteGuard(self.loss, lambda: getattr(self.checkpointer, "path", None))
         self.frames = 0
         self.updates = 0
         self.resumes = 0
@@ -119,6 +122,7 @@ class OffPolicyTrainer:
         }
 
     def save_checkpoint(self):
+        self.guard.check_weights(self.frames, self.updates)
         return self.checkpointer.save(self.state_dict())
 
     def load_checkpoint(self) -> int:
@@ -162,8 +166,10 @@ class OffPolicyTrainer:
             sample = self.replay.sample()
             losses = self.loss(sample)
             total = sum_losses(losses)
+            self.guard.check_loss(total, losses, self.frames, self.updates + 1)
             self.optimizer.zero_grad(set_to_none=True)
             total.backward()
+            self.guard.check_gradients(self.frames, self.updates + 1)
             self.optimizer.step()
             self.target_updater.step()
             self.updates += 1
