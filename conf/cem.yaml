@@ -5,6 +5,7 @@
 #   python recipes/cem.py env=basicnav algo=sac_lag_ir   # SAC-Lag, k-NN intrinsic reward
 # Settings left null take Table 6.1's value for the env (torchrl_safe.objectives.cem.TABLE_6_1).
 defaults:
+  - env_overrides_open   # env.overrides.<setting>=value needs no + (torchrl_safe/training/hydra_support.py)
   - env: basicnav
   - critic: expected      # SAC-Lag variants: the expected-cost critic (alpha = 1)
   - network: default      # SAC-Lag variants (their algo config sets Table 6.2's sizes)

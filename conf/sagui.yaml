@@ -2,6 +2,7 @@
 #   python recipes/sagui.py stage=all env=sagui_static
 #   python recipes/sagui.py stage=student guide=outputs/sagui/<run>/guide env=sagui_static sampling=linear_decay
 defaults:
+  - env_overrides_open   # env.overrides.<setting>=value needs no + (torchrl_safe/training/hydra_support.py)
   - network: default
   - schedule: default
   - critic: expected          # the student's safety critic (risk-averse SaGui: critic=gaussian|iqn, alpha<1)

@@ -1,5 +1,6 @@
 # WCSAC / SAC-Lag (chapters 3-4). `python recipes/wcsac.py env=pointgoal critic=iqn alpha=0.5`
 defaults:
+  - env_overrides_open   # env.overrides.<setting>=value needs no + (torchrl_safe/training/hydra_support.py)
   - network: default
   - schedule: default
   - critic: expected

@@ -17,6 +17,21 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from torchrl_safe.training.config import ConfigError  # noqa: E402
+from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
+
+
+def validate_aggregate_config(cfg) -> None:
+    """Check every setting's value (raises :class:`ConfigError`); ``main`` checks the keys first."""
+    group_out = cfg.group_out
+    if not OmegaConf.is_list(group_out) and not isinstance(group_out, (list, tuple)) \
+            or any(not isinstance(g, str) or not g for g in group_out):
+        raise ConfigError(f"group_out={OmegaConf.to_container(group_out) if OmegaConf.is_config(group_out) else group_out!r}"
+                          " is not allowed: it must be a list of override names, e.g. group_out=[seed] or "
+                          "group_out=[seed,eval_episodes].")
+    if cfg.sweep_dir is not None and not isinstance(cfg.sweep_dir, str):
+        raise ConfigError(f"sweep_dir={cfg.sweep_dir!r} is not allowed: it must be a directory path.")
+
 
 def _flat(metrics: dict) -> dict:
     out = {k: metrics[k] for k in ("expected_return", "expected_cost", "cost_rate", "violation_rate")}
@@ -58,6 +73,11 @@ def format_summary(summary: dict) -> str:
 
 @hydra.main(config_path="../conf", config_name="aggregate", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    try:
+        validate_known_keys(cfg, "aggregate")
+        validate_aggregate_config(cfg)
+    except ConfigError as err:
+        raise SystemExit(f"Invalid configuration: {err}") from None
     sweep_dir = Path(cfg.sweep_dir or "")
     if not cfg.sweep_dir or not sweep_dir.is_dir():
         raise SystemExit(f"sweep_dir={cfg.sweep_dir!r} is not a directory: pass the multirun sweep directory.")

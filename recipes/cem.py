@@ -55,7 +55,19 @@ from torchrl_safe.training import (  # noqa: E402
     build_target_updater,
     configure_cpu,
 )
-from torchrl_safe.training.config import require_choice, require_number, validate_schedule  # noqa: E402
+from torchrl_safe.training.config import (  # noqa: E402
+    reject_nonfinite,
+    require_bool,
+    require_choice,
+    require_cost_limit,
+    require_int_list,
+    require_number,
+    validate_critic,
+    validate_network,
+    validate_sac_algo,
+    validate_schedule,
+)
+from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.transforms import KNNIntrinsicReward, RewardFree  # noqa: E402
 
 ALGOS = ("cem", "mepol", "sac_lag_rf", "sac_lag_ir")
@@ -67,6 +79,7 @@ TABLE_FALLBACK = "pointgoal"  # envs without a Table 6.1 column take the navigat
 def resolve_config(cfg) -> dict:
     """Validate ``cfg`` and fill its null settings from Table 6.1; returns a plain dict."""
     plain = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+    plain.pop("hydra", None)
     name = require_choice(plain, "env.name", available_envs())
     algo_name = require_choice(plain, "algo.name", ALGOS)
     require_choice(plain, "logger.backend", ("csv", "tensorboard", "wandb", "none"))
@@ -74,9 +87,24 @@ def resolve_config(cfg) -> dict:
     require_number(plain, "num_trajectories", low=1, integer=True)
     require_number(plain, "epochs", low=1, integer=True, allow_none=True)
     require_number(plain, "horizon", low=2, integer=True, allow_none=True)
-    require_number(plain, "cost_limit", low=0.0, allow_none=True)
+    require_cost_limit(plain, "cost_limit", allow_none=True)
+    require_cost_limit(plain, "env.cost_limit")
     require_number(plain, "heatmap_bins", low=2, integer=True)
     require_number(plain, "checkpoint_every", low=1, integer=True)
+    require_number(plain, "threads", low=1, integer=True)
+    require_number(plain, "final_trajectories", low=1, integer=True, allow_none=True)
+    require_bool(plain, "resume")
+    require_number(plain, "algo.k", low=1, integer=True, allow_none=True)
+    require_int_list(plain, "algo.features", low=0, allow_none=True)
+    if plain["algo"].get("particle_key") is not None and not isinstance(plain["algo"]["particle_key"], str):
+        raise ConfigError(f"algo.particle_key={plain['algo']['particle_key']!r} is not allowed: it must be an "
+                          "observation key (a string) or null.")
+    if algo_name in ON_POLICY and plain.get("total_frames") is not None:
+        raise ConfigError(f"total_frames={plain['total_frames']!r} is not allowed with algo={algo_name}: its length "
+                          "is epochs x num_trajectories x horizon; leave total_frames null (it sets the SAC-Lag "
+                          "variants' frames).")
+    require_number(plain, "total_frames", low=1, integer=True, allow_none=True)
+    validate_env_overrides(name, plain["env"].get("overrides"))
     table = TABLE_6_1.get(name)
     if table is None:
         print(f"env={name} has no column in Table 6.1: its null settings take the {TABLE_FALLBACK} column.")
@@ -95,9 +123,11 @@ def resolve_config(cfg) -> dict:
     plain["epochs"] = plain["epochs"] or table["epochs"]
     plain["horizon"] = int(probe.max_episode_steps)
     plain["cost_limit"] = float(plain["cost_limit"] if plain["cost_limit"] is not None else plain["env"]["cost_limit"])
-    plain["final_trajectories"] = plain.get("final_trajectories") or plain["num_trajectories"]
+    if plain.get("final_trajectories") is None:
+        plain["final_trajectories"] = plain["num_trajectories"]
     algo = plain["algo"]
-    algo["k"] = algo.get("k") or table["k"]
+    if algo.get("k") is None:
+        algo["k"] = table["k"]
     if algo.get("particle_key") is None:
         algo["particle_key"] = "agent_pos" if "agent_pos" in probe.observation_spec.keys() else "observation"
     if algo["particle_key"] not in probe.observation_spec.keys(True, True):
@@ -118,15 +148,33 @@ def resolve_config(cfg) -> dict:
         require_number(plain, "algo.max_inner_steps", low=1, integer=True)
         require_number(plain, "algo.max_backtracks", low=0, integer=True)
         require_number(plain, "algo.value_steps", low=0, integer=True)
+        require_number(plain, "algo.value_batch_size", low=1, integer=True)
+        require_number(plain, "algo.value_lr", low=0.0, low_open=True)
         require_number(plain, "algo.gamma", low=0.0, high=1.0, low_open=True)
+        require_number(plain, "algo.lmbda", low=0.0, high=1.0)
+        require_number(plain, "algo.eps", low=0.0, low_open=True)
+        require_number(plain, "algo.log_std_init")
+        require_number(plain, "algo.init_safety_weight", low=0.0)
+        require_int_list(plain, "algo.policy_hidden")
+        require_int_list(plain, "algo.value_hidden")
+        require_bool(plain, "algo.squash_actions", allow_none=True)
     else:
         require_number(plain, "alpha", low=0.0, high=1.0, low_open=True)
         require_number(plain, "algo.eval_every_epochs", low=1, integer=True)
-        plain["total_frames"] = plain.get("total_frames") or plain["epochs"] * plain["horizon"]
+        validate_sac_algo(plain)
+        validate_critic(plain)
+        validate_network(plain)
+        if algo_name == "sac_lag_ir":
+            require_number(plain, "algo.intrinsic_k", low=1, integer=True)
+            require_number(plain, "algo.intrinsic_window", low=1, integer=True)
+            require_number(plain, "algo.intrinsic_scale", low=0.0)
+        if plain.get("total_frames") is None:
+            plain["total_frames"] = plain["epochs"] * plain["horizon"]
         sched = plain["schedule"]
         sched["log_every"] = plain["horizon"]
         sched["eval_every"] = algo["eval_every_epochs"] * plain["horizon"]
         validate_schedule(plain)
+    reject_nonfinite(plain)  # the settings not checked by name above
     return plain
 
 
@@ -298,6 +346,7 @@ def run_exploration(cfg: dict, run_dir) -> dict:
 @exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     try:
+        validate_known_keys(cfg, "cem")
         plain = resolve_config(cfg)
     except ConfigError as err:
         raise SystemExit(f"Invalid configuration: {err}") from None

@@ -50,6 +50,7 @@ from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
 from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
+from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,
@@ -67,7 +68,14 @@ from torchrl_safe.training import (  # noqa: E402
     validate_wcsac_config,
 )
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
-from torchrl_safe.training.config import require_choice, require_number  # noqa: E402
+from torchrl_safe.training.config import (  # noqa: E402
+    reject_nonfinite,
+    require_bool,
+    require_choice,
+    require_cost_limit,
+    require_frames_multiple,
+    require_number,
+)
 from torchrl_safe.transforms import DisplacementReward, SafetyMapping  # noqa: E402
 
 STAGES = ("guide", "student", "all")
@@ -78,18 +86,30 @@ EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationTyp
 def validate_sagui_config(cfg) -> None:
     """Check every setting before any work starts (raises :class:`ConfigError`)."""
     stage = require_choice(cfg, "stage", STAGES)
-    validate_wcsac_config(cfg)
+    validate_wcsac_config(cfg, finish=False)
     require_choice(cfg, "sampling.mode", MODES)
     require_choice(cfg, "reg.name", REGULARIZATIONS)
     require_choice(cfg, "test_exploration", EXPLORATION)
     require_choice(cfg, "guide_training.auxiliary_reward", ("displacement", "none"))
     clip = list(cfg.sampling.ratio_clip)
-    if len(clip) != 2 or not 0.0 <= clip[0] <= clip[1]:
+    if len(clip) != 2 or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in clip) \
+            or not 0.0 <= clip[0] <= clip[1]:
         raise ConfigError(f"sampling.ratio_clip={clip} is not allowed: it needs [low, high] with 0 <= low <= high.")
     if cfg.sampling.mode == "control_switch":
         require_number(cfg, "sampling.student_fraction", low=0.0, high=1.0)
     if cfg.reg.name in ("fixreg", "decreg"):
         require_number(cfg, "reg.kl_weight", low=0.0)
+    elif cfg.reg.kl_weight is not None:
+        raise ConfigError(f"reg.kl_weight={cfg.reg.kl_weight!r} is not allowed with reg={cfg.reg.name}: its KL "
+                          "weight is not a setting (only fixreg and decreg take one); leave it null.")
+    for key in ("ratio_in_square", "require_both"):
+        if cfg.sampling.get(key) is not None:
+            require_bool(cfg, f"sampling.{key}")
+    require_bool(cfg, "guide_training.fixed_entropy_weight")
+    require_number(cfg, "guide_training.eval_episodes", low=1, integer=True)
+    if not isinstance(cfg.guide_training.position_key, str):
+        raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not allowed: "
+                          "it must be an observation key (a string).")
     require_number(cfg, "test_episodes", low=0, integer=True)
     epoch = require_number(cfg, "epoch_frames", low=1, integer=True)
     if epoch % cfg.schedule.frames_per_batch:
@@ -99,8 +119,13 @@ def validate_sagui_config(cfg) -> None:
         )
     if epoch > cfg.total_frames:
         raise ConfigError(f"epoch_frames={epoch} is not allowed: it must not exceed total_frames={cfg.total_frames}.")
+    if cfg.total_frames % epoch:
+        raise ConfigError(f"total_frames={cfg.total_frames} is not allowed with epoch_frames={epoch}: it must be a "
+                          f"whole number of epochs (the last {cfg.total_frames % epoch} frames would have no test "
+                          "and no linear-decay step).")
     require_number(cfg, "guide_training.total_frames", low=1, integer=True)
-    require_number(cfg, "guide_training.cost_limit", low=0.0, allow_none=True)
+    require_frames_multiple(cfg, "guide_training.total_frames", cfg.schedule.frames_per_batch)
+    require_cost_limit(cfg, "guide_training.cost_limit", allow_none=True)
     require_number(cfg, "guide_training.entropy_weight", low=0.0, low_open=True)
     require_number(cfg, "guide_training.displacement_scale", low=0.0)
     guide_env = guide_env_name(cfg)
@@ -111,12 +136,15 @@ def validate_sagui_config(cfg) -> None:
             f"guide_training.env={guide_env!r} is not a known environment; set guide_training.env to one of "
             f"{', '.join(available_envs())}."
         )
+    if stage in ("guide", "all"):
+        validate_env_overrides(guide_env, cfg.env.get("overrides"))
     if stage == "student":
         if not cfg.guide:
             raise ConfigError("stage=student needs guide=<a guide run directory or its policy.pt>.")
         path = Path(cfg.guide)
         if not (path.is_file() or (path / "policy.pt").is_file() or (path / "guide" / "policy.pt").is_file()):
             raise ConfigError(f"guide={cfg.guide!r} is not allowed: no policy.pt there (or under guide/).")
+    reject_nonfinite(cfg)  # the settings not checked by name above
 
 
 def guide_env_name(cfg) -> str:
@@ -362,6 +390,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
 @exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     try:
+        validate_known_keys(cfg, "sagui")
         validate_sagui_config(cfg)
     except ConfigError as err:
         raise SystemExit(f"Invalid configuration: {err}") from None

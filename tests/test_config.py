@@ -31,7 +31,7 @@ def test_defaults_are_valid():
         (["algo.name=ppo"], "algo.name='ppo' is not allowed; allowed: sac_lag, sac"),
         (["alpha=0.0"], r"alpha=0.0 is not allowed: it must lie in \(0.0, 1.0\]"),
         (["alpha=1.5"], r"alpha=1.5 is not allowed: it must lie in \(0.0, 1.0\]"),
-        (["cost_limit=-1"], r"cost_limit=-1 is not allowed: it must lie in \[0.0, inf\]"),
+        (["cost_limit=-1"], r"cost_limit=-1 is not allowed: it must lie in \[0.0, 1e\+09\]"),
         (["total_frames=100", "schedule.update_after=500"], "The schedule never updates"),
         (["schedule.batch_size=512", "schedule.buffer_size=100"], "schedule.batch_size=512 is not allowed"),
         (["env.num_envs=3"], "schedule.frames_per_batch=100 is not allowed: it must be a multiple of env.num_envs=3"),

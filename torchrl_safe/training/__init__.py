@@ -1,6 +1,8 @@
 """The shared runtime of the recipes: config validation, builders, the off-policy loop,
 logging, checkpoints and the final evaluation. Hydra stays in the recipes."""
 
+from torchrl_safe.training import hydra_support  # noqa: F401  (resolvers and config nodes the conf/ files use)
+
 from torchrl_safe.training.builders import (
     build_actor,
     build_env,

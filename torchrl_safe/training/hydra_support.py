@@ -1,4 +1,4 @@
-"""Hydra glue shared by the recipes: resolvers used in ``conf/``."""
+"""Hydra glue shared by the recipes: resolvers used in ``conf/`` and the ``env_overrides_open`` config node."""
 
 from __future__ import annotations
 
@@ -30,4 +30,20 @@ def register_resolvers() -> None:
         OmegaConf.register_new_resolver("run_name", run_name)
 
 
+def register_configs() -> None:
+    """Register ``env_overrides_open``: an ``env.overrides`` mapping outside Hydra's struct mode.
+
+    First in the training recipes' defaults, it lets ``env.overrides.<setting>=value`` (and
+    ``env.overrides={...}``) add env settings without a ``+``; the env yaml merges its
+    ``overrides: {}`` into it and the flag stays. The settings are then checked against the env's
+    own (:func:`torchrl_safe.training.schema.validate_env_overrides`).
+    """
+    from hydra.core.config_store import ConfigStore
+
+    node = OmegaConf.create({"env": {"overrides": {}}})
+    OmegaConf.set_struct(node.env.overrides, False)
+    ConfigStore.instance().store(name="env_overrides_open", node=node)
+
+
 register_resolvers()
+register_configs()
