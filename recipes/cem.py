@@ -67,6 +67,7 @@ from torchrl_safe.training.config import (  # noqa: E402
     validate_sac_algo,
     validate_schedule,
 )
+from torchrl_safe.training.run_settings import check_run_settings  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.transforms import KNNIntrinsicReward, RewardFree  # noqa: E402
 
@@ -348,9 +349,11 @@ def main(cfg: DictConfig) -> dict:
     try:
         validate_known_keys(cfg, "cem")
         plain = resolve_config(cfg)
+        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        check_run_settings(cfg, "cem", checkpoints=[run_dir / "checkpoint.pt"])
     except ConfigError as err:
         raise SystemExit(f"Invalid configuration: {err}") from None
-    return run_exploration(plain, Path(HydraConfig.get().runtime.output_dir))
+    return run_exploration(plain, run_dir)
 
 
 if __name__ == "__main__":

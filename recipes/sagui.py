@@ -50,6 +50,7 @@ from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
 from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
+from torchrl_safe.training.run_settings import check_run_settings  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
@@ -392,6 +393,9 @@ def main(cfg: DictConfig) -> dict:
     try:
         validate_known_keys(cfg, "sagui")
         validate_sagui_config(cfg)
+        out = Path(HydraConfig.get().runtime.output_dir)
+        parts = {"guide": ["guide"], "student": ["student"], "all": ["guide", "student"]}[cfg.stage]
+        check_run_settings(cfg, "sagui", checkpoints=[out / p / "checkpoint.pt" for p in parts])
     except ConfigError as err:
         raise SystemExit(f"Invalid configuration: {err}") from None
     run_dir = Path(HydraConfig.get().runtime.output_dir)

@@ -1,0 +1,107 @@
+"""A resume with settings that change the run is refused before any work (issue 11, item 3)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import TINY
+from torchrl_safe.training.run_settings import ResumeError, changed_settings, check_run_settings, flat_settings
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _wcsac(run_dir, *overrides):
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / "wcsac.py"), *TINY, *overrides,
+                           f"hydra.run.dir={run_dir}"], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("wcsac_run")
+    proc = _wcsac(run_dir)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir
+
+
+def _snapshot(run_dir):
+    return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted(run_dir.rglob("*"))
+            if p.is_file() and p.suffix != ".log"}
+
+
+@pytest.mark.parametrize("changes, named", [
+    (["alpha=0.5"], ["alpha: 1.0 -> 0.5"]),
+    (["cost_limit=10"], ["cost_limit: null -> 10"]),
+    (["critic=iqn"], ['critic.name: "expected" -> "iqn"', "critic.safety_lr_multiplier: 50.0 -> 20.0"]),
+    (["algo.lr=0.003", "seed=1"], ["algo.lr: 0.001 -> 0.003", "seed: 0 -> 1"]),
+    (["env.overrides.n_missions=50"], ["env.overrides.n_missions: (absent) -> 50"]),
+])
+def test_resume_with_changed_settings_is_refused_and_leaves_the_run_as_it_was(finished_run, changes, named):
+    before = _snapshot(finished_run)
+    proc = _wcsac(finished_run, "resume=true", *changes)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 1, out[-3000:]
+    assert "resume=true with settings that differ from the run" in out
+    for text in named:
+        assert text in out, out[-3000:]
+    assert "Traceback" not in out and "state_dict" not in out
+    # .hydra/config.yaml was rewritten by Hydra at launch and put back; nothing else changed
+    assert _snapshot(finished_run) == before
+
+
+def test_resume_with_allow_listed_changes_is_accepted_and_recorded(finished_run, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "copy"
+    shutil.copytree(finished_run, run_dir)
+    proc = _wcsac(run_dir, "resume=true", "total_frames=400", "eval_episodes=10", "threads=2")
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    assert "resume: changed eval_episodes: 20 -> 10; threads: 1 -> 2; total_frames: 300 -> 400" in out
+    settings = json.loads((run_dir / "settings.json").read_text())
+    assert settings["history"][-1]["changed"] == {"eval_episodes": [20, 10], "threads": [1, 2],
+                                                  "total_frames": [300, 400]}
+    assert settings["settings"]["total_frames"] == 400
+    assert "total_frames: 400" in (run_dir / ".hydra" / "config.yaml").read_text()
+    assert json.loads((run_dir / "eval.json").read_text())["episodes"] == 10
+
+
+def test_sagui_resume_without_a_checkpoint_is_refused(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "sagui.py"), "env=spy_unimodal",
+                           "guide_training.env=spy_unimodal", "resume=true", f"hydra.run.dir={tmp_path}"],
+                          capture_output=True, text=True, timeout=120)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 1
+    assert (f"resume=true but there is no checkpoint at {tmp_path / 'guide' / 'checkpoint.pt'} or "
+            f"{tmp_path / 'student' / 'checkpoint.pt'}") in out, out[-2000:]
+    assert not (tmp_path / "guide").exists() and not (tmp_path / "student").exists()
+
+
+def test_sagui_total_frames_may_change_unless_it_sets_the_decay(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    def cfg(*overrides):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            return compose("sagui", overrides=["env=spy_unimodal", "guide_training.env=spy_unimodal", *overrides])
+
+    for sampling, refused in (("control_switch", False), ("linear_decay", True)):
+        run_dir = tmp_path / sampling
+        check_run_settings(cfg(f"sampling={sampling}"), "sagui", run_dir)
+        (run_dir / "student").mkdir()
+        (run_dir / "student" / "checkpoint.pt").write_bytes(b"")
+        resumed = cfg(f"sampling={sampling}", "total_frames=40000", "resume=true")
+        if refused:
+            with pytest.raises(ResumeError, match="total_frames: 30000 -> 40000"):
+                check_run_settings(resumed, "sagui", run_dir, checkpoints=[run_dir / "student" / "checkpoint.pt"])
+        else:
+            assert check_run_settings(resumed, "sagui", run_dir, checkpoints=[run_dir / "student" / "checkpoint.pt"]) \
+                == {"total_frames": (30000, 40000)}
+
+
+def test_changed_settings_compares_types_and_absent_keys():
+    old = flat_settings({"a": 1, "b": {"c": [1, 2]}, "logger": {"backend": "csv"}})
+    new = flat_settings({"a": 1.0, "b": {"c": [1, 2], "d": 3}, "logger": {"backend": "none"}})
+    refused, accepted = changed_settings(old, new, ["logger."])
+    assert refused == {"a": (1, 1.0), "b.d": ("(absent)", 3)} and accepted == {"logger.backend": ("csv", "none")}

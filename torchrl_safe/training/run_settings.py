@@ -1,0 +1,197 @@
+"""A resumed run must be the run it continues: its settings are compared before any work.
+
+At a fresh start, :func:`check_run_settings` writes ``settings.json`` in the run directory
+(atomically): every setting of the run, flattened to dotted keys, and the text of Hydra's
+``.hydra/*.yaml`` files. A launch with ``resume=true``
+
+* is refused if the run has no checkpoint (for SaGui: neither ``guide/`` nor ``student/``);
+* is refused if a setting outside the recipe's allow-list (:func:`allowed_changes`: lengths,
+  logging, threads, checkpoint frequency, the final evaluation) differs, naming each changed
+  key with both values. Hydra rewrites ``.hydra/config.yaml`` (and ``overrides.yaml``,
+  ``hydra.yaml``) at every launch, before the recipe runs: a refused resume puts back the texts of
+  the last accepted launch, so the directory still describes the run it holds;
+* is accepted otherwise; changed allow-listed keys are printed and appended to
+  ``settings.json``'s ``history`` (with the checkpoint's files left as they are, and
+  ``.hydra/config.yaml`` holding the settings the rest of the run uses).
+
+A run directory from before this file existed has no ``settings.json``: its resume is accepted
+with a warning and the file is written then.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Iterable
+
+from omegaconf import OmegaConf
+
+from torchrl_safe.training.config import ConfigError
+
+SETTINGS_NAME = "settings.json"
+HYDRA_FILES = ("config.yaml", "overrides.yaml", "hydra.yaml")
+
+# Keys (or key prefixes ending in ".") a resume may change: they set how long the run is, what it
+# logs and how often it checkpoints, and the final evaluation, not the training itself.
+_COMMON = ("total_frames", "eval_episodes", "logger.", "threads", "resume", "schedule.log_every",
+           "schedule.checkpoint_every")
+ALLOWED = {
+    "wcsac": _COMMON,
+    "sagui": _COMMON,
+    "cem": ("epochs", "total_frames", "final_trajectories", "heatmap_bins", "checkpoint_every", "logger.", "threads",
+            "resume", "schedule.log_every", "schedule.checkpoint_every"),
+}
+
+
+class ResumeError(ConfigError):
+    """``resume=true`` cannot continue this run directory with these settings."""
+
+
+def allowed_changes(recipe: str, settings: dict) -> tuple[str, ...]:
+    """The allow-list of ``recipe`` for a run with ``settings`` (flat)."""
+    allowed = ALLOWED.get(recipe, _COMMON)
+    if recipe == "sagui" and (settings.get("sampling.mode") == "linear_decay" or settings.get("reg.name") == "decreg"):
+        # total_frames sets the number of epochs, hence the decay rate of linear_decay and DECREG's schedule
+        allowed = tuple(k for k in allowed if k != "total_frames")
+    return allowed
+
+
+def flat_settings(cfg) -> dict:
+    """Every setting of ``cfg`` (resolved, without ``hydra``) as ``{dotted key: value}``."""
+    plain = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+    plain.pop("hydra", None)
+    out: dict = {}
+
+    def walk(node, prefix):
+        if isinstance(node, dict):  # an empty mapping (env.overrides: {}) adds no key
+            for k, v in node.items():
+                walk(v, f"{prefix}{k}.")
+        else:
+            out[prefix[:-1]] = node
+
+    walk(plain, "")
+    return json.loads(json.dumps(out))  # the values as settings.json will give them back
+
+
+def _is_allowed(key: str, allowed: Iterable[str]) -> bool:
+    return any(key == a or (a.endswith(".") and key.startswith(a)) for a in allowed)
+
+
+def changed_settings(old: dict, new: dict, allowed: Iterable[str]) -> tuple[dict, dict]:
+    """``(refused, accepted)``: ``{key: (old, new)}`` of the keys that differ, outside / inside ``allowed``."""
+    missing = "(absent)"
+    refused, accepted = {}, {}
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key, missing), new.get(key, missing)
+        if a == b and type(a) is type(b):
+            continue
+        (accepted if _is_allowed(key, allowed) else refused)[key] = (a, b)
+    return refused, accepted
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(payload, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _hydra_dir() -> Path | None:
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    hc = HydraConfig.get()
+    if hc.output_subdir is None:
+        return None
+    return Path(hc.runtime.output_dir) / hc.output_subdir
+
+
+def _hydra_texts(hydra_dir: Path | None) -> dict:
+    if hydra_dir is None:
+        return {}
+    return {name: (hydra_dir / name).read_text() for name in HYDRA_FILES if (hydra_dir / name).exists()}
+
+
+def _fmt(value) -> str:
+    return value if value == "(absent)" else json.dumps(value)
+
+
+def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (), hydra_dir=None,
+                       log=print) -> dict | None:
+    """Record (fresh start) or compare (``cfg.resume``) the run's settings; raises :class:`ResumeError`.
+
+    Args:
+        cfg: the run's config.
+        recipe: ``wcsac``, ``sagui`` or ``cem`` (picks the allow-list).
+        run_dir: the run directory (default: Hydra's output directory).
+        checkpoints: the checkpoint files a resume may continue from (at least one must exist).
+        hydra_dir: where Hydra saved this launch's ``config.yaml`` (default: the running app's).
+
+    Returns the accepted changes ``{key: (old, new)}`` of a resume, else None.
+    """
+    if run_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        run_dir = HydraConfig.get().runtime.output_dir
+    run_dir = Path(run_dir)
+    hydra_dir = Path(hydra_dir) if hydra_dir is not None else _hydra_dir()
+    path = run_dir / SETTINGS_NAME
+    settings = flat_settings(cfg)
+    texts = _hydra_texts(hydra_dir)
+    now = time.strftime("%Y-%m-%dT%H:%M:%S")
+    if not bool(settings.get("resume", False)):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(path, {"recipe": recipe, "settings": settings, "hydra_files": texts,
+                           "history": [{"started": now}]})
+        return None
+
+    checkpoints = [Path(c) for c in checkpoints]
+    if not any(c.exists() for c in checkpoints):
+        where = " or ".join(str(c) for c in checkpoints) or str(run_dir)
+        raise ResumeError(f"resume=true but there is no checkpoint at {where}; run once without resume first "
+                          "(or set resume=false to start afresh).")
+    if not path.exists():
+        log(f"resume: {path} is missing (a run from before settings were recorded): the settings are not compared.")
+        _write_json(path, {"recipe": recipe, "settings": settings, "hydra_files": texts,
+                           "history": [{"resumed_unchecked": now}]})
+        return {}
+    try:
+        stored = json.loads(path.read_text())
+        old = stored["settings"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise ResumeError(f"resume=true but {path} is not a settings file ({err}); it records the run's settings "
+                          "at its first start.") from None
+    refused, accepted = changed_settings(old, settings, allowed_changes(recipe, old))
+    accepted.pop("resume", None)
+    if refused:
+        if hydra_dir is not None:  # Hydra already wrote this launch's files: put back those of the run
+            for name, text in stored.get("hydra_files", {}).items():
+                _write_text(hydra_dir / name, text)
+        lines = "; ".join(f"{k}: {_fmt(a)} -> {_fmt(b)}" for k, (a, b) in refused.items())
+        allowed = ", ".join(a.rstrip(".") + ("*" if a.endswith(".") else "") for a in allowed_changes(recipe, old))
+        raise ResumeError(
+            f"resume=true with settings that differ from the run in {run_dir}: {lines}. A resumed run must be the "
+            f"run it continues; only {allowed} may change. Start a new run (another directory) for new settings."
+        )
+    if accepted:
+        log("resume: changed " + "; ".join(f"{k}: {_fmt(a)} -> {_fmt(b)}" for k, (a, b) in accepted.items()))
+    stored["settings"] = settings
+    stored["hydra_files"] = texts or stored.get("hydra_files", {})
+    stored.setdefault("history", []).append(
+        {"resumed": now, "changed": {k: [a, b] for k, (a, b) in accepted.items()}})
+    _write_json(path, stored)
+    return accepted
