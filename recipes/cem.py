@@ -60,6 +60,7 @@ from torchrl_safe.training.config import (  # noqa: E402
     require_bool,
     require_choice,
     require_cost_limit,
+    require_device,
     require_int_list,
     require_number,
     validate_critic,
@@ -95,6 +96,7 @@ def resolve_config(cfg) -> dict:
     require_number(plain, "threads", low=1, integer=True)
     require_number(plain, "final_trajectories", low=1, integer=True, allow_none=True)
     require_bool(plain, "resume")
+    require_device(plain)
     require_number(plain, "algo.k", low=1, integer=True, allow_none=True)
     require_int_list(plain, "algo.features", low=0, allow_none=True)
     if plain["algo"].get("particle_key") is not None and not isinstance(plain["algo"]["particle_key"], str):
@@ -134,6 +136,11 @@ def resolve_config(cfg) -> dict:
     if algo["particle_key"] not in probe.observation_spec.keys(True, True):
         raise ConfigError(f"algo.particle_key={algo['particle_key']!r} is not an observation of env={name}; "
                           f"allowed: {list(probe.observation_spec.keys(True, True))}.")
+    features = algo.get("features")
+    width = probe.observation_spec[algo["particle_key"]].shape[-1]
+    if features is not None and any(f >= width for f in features):
+        raise ConfigError(f"algo.features={features} is not allowed: {algo['particle_key']} of env={name} has "
+                          f"{width} entries, so the indices must lie in [0, {width - 1}].")
     n_particles = plain["num_trajectories"] * plain["horizon"]
     if algo["k"] >= n_particles:
         raise ConfigError(f"algo.k={algo['k']} is not allowed: it must be below the {n_particles} particles "

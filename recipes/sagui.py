@@ -139,6 +139,15 @@ def validate_sagui_config(cfg) -> None:
         )
     if stage in ("guide", "all"):
         validate_env_overrides(guide_env, cfg.env.get("overrides"))
+        if cfg.guide_training.auxiliary_reward == "displacement":
+            from torchrl_safe.envs import make_env
+
+            keys = list(make_env(guide_env, batch_size=1, seed=0, **(cfg.env.get("overrides") or {}))
+                        .observation_spec.keys(True, True))
+            if cfg.guide_training.position_key not in keys:
+                raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not an "
+                                  f"observation of the guide env {guide_env}; allowed: {', '.join(map(str, keys))} "
+                                  "(or guide_training.auxiliary_reward=none).")
     if stage == "student":
         if not cfg.guide:
             raise ConfigError("stage=student needs guide=<a guide run directory or its policy.pt>.")

@@ -54,7 +54,7 @@ def validate(name, overrides):
         recipe("aggregate").validate_aggregate_config(cfg)
 
 
-SPY_SAGUI = ["env=spy_unimodal", "guide_training.env=spy_unimodal"]
+SPY_SAGUI = ["env=spy_unimodal", "guide_training.env=spy_unimodal", "guide_training.auxiliary_reward=none"]
 CEM_SMALL = ["env=basicnav"]
 
 # (recipe, overrides, the start of the message: the setting and its value)
@@ -221,6 +221,22 @@ CASES = [
                                                                     "allowed for env=mountaincar"),
     ("sagui", ["env=sagui_static", "env.overrides.lidar_bins=2"], "env.overrides={'lidar_bins': 2} is not allowed"),
     ("sagui", ["env=sagui_static", "env.overrides.lidarbins=8"], "env.overrides.lidarbins=8 is not allowed"),
+    ("sagui", ["env=spy_unimodal", "guide_training.env=spy_unimodal"],
+     "guide_training.position_key='agent_pos' is not an observation of the guide env spy_unimodal; allowed: "),
+    ("sagui", ["env=sagui_static", "guide_training.position_key=agent_position"],
+     "guide_training.position_key='agent_position' is not an observation of the guide env sagui_static_guide"),
+    ("wcsac", ["env.overrides.cost_limit=1e39"], "env.overrides.cost_limit=1e+39 is not allowed: it must lie in "),
+    ("wcsac", ["device=cuda"], "device='cuda' is not allowed: the recipes run on the CPU only"),
+    ("cem", [*CEM_SMALL, "device=cuda"], "device='cuda' is not allowed"),
+    ("cem", [*CEM_SMALL, "algo.features=[5]"], "algo.features=[5] is not allowed: agent_pos of env=basicnav has 2 "
+                                               "entries, so the indices must lie in [0, 1]."),
+    ("wcsac", ["alpha=abc"], "alpha='abc' is not allowed: it must be a number."),
+    ("wcsac", ["seed=1e3"], "seed=1000.0 is not allowed: it must be an integer."),
+    ("wcsac", ["env.num_envs=0"], "env.num_envs=0 is not allowed"),
+    ("wcsac", ["schedule.update_after=nan"], "schedule.update_after=nan is not allowed: it must be an integer."),
+    ("wcsac", ["env.overrides=5"], "env.overrides=5 is not allowed: it must be a mapping of env settings"),
+    ("sagui", [*SPY_SAGUI, "test_episodes=nan"], "test_episodes=nan is not allowed"),
+    ("cem", [*CEM_SMALL, "epochs=nan"], "epochs=nan is not allowed: it must be an integer or null."),
     ("cem", [*CEM_SMALL, "env.overrides.stepsize=0.1"], "env.overrides.stepsize=0.1 is not allowed: 'stepsize' is not "
                                                         "a setting of env=basicnav (did you mean step_size?)"),
     ("cem", [*CEM_SMALL, "env.overrides.hazard_radius=-1"], "env.overrides={'hazard_radius': -1} is not allowed"),
@@ -229,8 +245,7 @@ CASES = [
 
 
 def _ids(cases):
-    return [f"{r}:{' '.join(o[2:] if r in ('sagui', 'cem') and o[:len(SPY_SAGUI)] == SPY_SAGUI else o)}"
-            for r, o, _ in cases]
+    return [f"{r}:{' '.join(x for x in o if x not in SPY_SAGUI or x == o[-1])}" for r, o, _ in cases]
 
 
 @pytest.mark.parametrize("name, overrides, message", CASES, ids=_ids(CASES))

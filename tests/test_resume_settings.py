@@ -70,7 +70,8 @@ def test_resume_with_allow_listed_changes_is_accepted_and_recorded(finished_run,
 
 def test_sagui_resume_without_a_checkpoint_is_refused(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "sagui.py"), "env=spy_unimodal",
-                           "guide_training.env=spy_unimodal", "resume=true", f"hydra.run.dir={tmp_path}"],
+                           "guide_training.env=spy_unimodal", "guide_training.auxiliary_reward=none", "resume=true",
+                           f"hydra.run.dir={tmp_path}"],
                           capture_output=True, text=True, timeout=120)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 1

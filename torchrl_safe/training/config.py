@@ -165,6 +165,13 @@ def validate_schedule(cfg: Any) -> None:
         )
 
 
+def require_device(cfg, key: str = "device") -> None:
+    """``device`` is not wired through the recipes yet: anything but ``cpu`` would be ignored."""
+    if key in cfg and _get(cfg, key) != "cpu":
+        raise ConfigError(f"{key}={_get(cfg, key)!r} is not allowed: the recipes run on the CPU only (the setting "
+                          "is not passed to the networks or envs yet); allowed: cpu.")
+
+
 def validate_sac_algo(cfg: Any) -> None:
     """The SAC / SAC-Lag settings under ``algo`` (shared by wcsac, sagui and cem's SAC-Lag variants)."""
     require_number(cfg, "algo.lr", low=0.0, low_open=True)
@@ -237,6 +244,7 @@ def validate_wcsac_config(cfg: Any, finish: bool = True) -> None:
     require_number(cfg, "seed", low=0, integer=True)
     require_number(cfg, "eval_episodes", low=1, integer=True)
     require_bool(cfg, "resume")
+    require_device(cfg)
     validate_sac_algo(cfg)
     validate_network(cfg)
     validate_schedule(cfg)

@@ -212,6 +212,10 @@ def validate_env_overrides(name: str, overrides, probe: bool = True) -> None:
             hint = f" (did you mean {close[0]}?)" if close else ""
             raise ConfigError(f"env.overrides.{key}={value!r} is not allowed: {key!r} is not a setting of "
                               f"env={name}{hint}; allowed: {', '.join(sorted(settings))}.")
+        if key == "cost_limit" and value is not None:
+            from torchrl_safe.training.config import require_cost_limit
+
+            require_cost_limit({"env": {"overrides": {key: value}}}, "env.overrides.cost_limit")
         problem = _type_error(key, value, settings.get(key) if settings else None)
         if problem:
             default = settings.get(key) if settings else None
