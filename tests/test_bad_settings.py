@@ -301,7 +301,8 @@ def table() -> str:
             msg = "(accepted)"
         except (ConfigError, HydraException) as err:
             msg = str(err)
-        shown = [o for o in overrides if o not in SPY_SAGUI and o not in CEM_SMALL or o == overrides[-1]]
+        hidden = {"sagui": SPY_SAGUI, "cem": CEM_SMALL}.get(name, [])
+        shown = [o for o in overrides if o not in hidden or o == overrides[-1]]
         rows.append(f"| {name} | `{' '.join(shown)}` | {re.sub(r'[|]', '/', msg)} |")
     return "\n".join(rows)
 

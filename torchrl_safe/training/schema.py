@@ -67,17 +67,29 @@ def _compose(config_name: str, overrides: list[str], with_hydra: bool = False) -
         return compose(config_name, overrides=overrides, return_hydra_config=with_hydra)
 
 
+_GROUPS: dict = {}
+_REFERENCES: dict = {}
+
+
 def reference_config(config_name: str, choices: Mapping[str, Any]) -> tuple[DictConfig, set]:
-    """The config of ``config_name`` with the run's group choices and no value override, and its groups."""
-    default = _compose(config_name, [], with_hydra=True)
-    groups = {g for g in default.hydra.runtime.choices if not g.startswith("hydra")}
+    """The config of ``config_name`` with the run's group choices and no value override, and its groups.
+
+    Cached per process (the conf files do not change while it runs); the result is read, never changed.
+    """
+    if config_name not in _GROUPS:
+        default = _compose(config_name, [], with_hydra=True)
+        _GROUPS[config_name] = {g for g in default.hydra.runtime.choices if not g.startswith("hydra")}
+    groups = _GROUPS[config_name]
     extra = sorted(g for g in choices if not g.startswith("hydra") and g not in groups)
     if extra:
         g = extra[0]
         raise ConfigError(f"+{g}={choices[g]} is not allowed: {config_name} has no {g!r} config group; "
                           f"its groups: {', '.join(sorted(groups))}.")
     overrides = [f"{g}={choices[g]}" for g in sorted(groups) if choices.get(g) is not None]
-    return _compose(config_name, overrides), groups
+    key = (config_name, tuple(overrides))
+    if key not in _REFERENCES:
+        _REFERENCES[key] = _compose(config_name, overrides)
+    return _REFERENCES[key], groups
 
 
 def _walk(node, prefix=""):
