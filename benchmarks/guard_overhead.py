@@ -20,7 +20,7 @@ from torchrl_safe.training.guard import FiniteGuard
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def main(critic="expected", updates=200, rounds=5):
+def main(critic="expected", updates=200, rounds=15):
     torch.set_num_threads(1)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("wcsac", overrides=[f"critic={critic}"])

@@ -15,10 +15,16 @@ and on failure finds the culprit (the loss terms, or the named parameters) and r
 checkpoint.
 
 Cost, measured with ``benchmarks/guard_overhead.py`` on the Spy game's sizes (SAC-Lag, 2x16
-networks, batch 256, 1 thread of a shared 2-core CPU, torch 2.13): an update takes about 3.0 ms
-(expected-cost critic) or 4.9 ms (IQN); the loss check costs about 6 us and the gradient check
-about 38 us (expected) / 65 us (IQN), together about 1.5 % of an update. On a GPU each check is
-one device-to-host sync per update.
+networks, batch 256, 1 thread, torch 2.13, a 2-core CPU shared with other jobs):
+
+* quiet machine: an update takes about 3.0 ms (expected-cost critic) or 4.9 ms (IQN); the loss
+  check costs about 6 us and the gradient check about 38 us (expected) / 65 us (IQN), about
+  1.5 % of an update together;
+* loaded machine (load average 5 on 2 cores): 4.8-10 ms per update, loss check 12-17 us,
+  gradient check 65-145 us (expected, IQN, Gaussian); the interleaved whole-update difference
+  was +1.6 % to +6.8 %, within the run-to-run noise at that load.
+
+On a GPU each check is one device-to-host sync per update (not measured: no GPU here).
 """
 
 from __future__ import annotations
