@@ -103,3 +103,12 @@ def test_guard_names_the_gradient_and_the_weight():
     losses = TensorDict({"loss_a": torch.tensor(1.0), "loss_b": torch.tensor(float("nan"))}, [])
     with pytest.raises(NonFiniteError, match=r"non-finite loss \(loss_b=nan\)"):
         guard.check_loss(losses["loss_a"] + losses["loss_b"], losses, 5, 1)
+
+
+def test_a_stale_checkpoint_is_not_named_as_the_last_good_one(tmp_path):
+    (tmp_path / "checkpoint.pt").write_bytes(b"from an older run")
+    proc = _run("wcsac.py", *TINY, f"hydra.run.dir={tmp_path}", after=60)  # NaN before the first checkpoint (100)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 1, out[-3000:]
+    assert re.search(r"Training stopped at frame 100, update \d+: non-finite loss .*No checkpoint was written", out)
+    assert (tmp_path / "checkpoint.pt").read_bytes() == b"from an older run"

@@ -69,7 +69,8 @@ class CEMTrainer:
         self.frames = 0
         self.history: list[dict] = []
         # Stops at the first epoch with a non-finite metric or weight (torchrl_safe.training.guard).
-        self.guard = FiniteGuard(self.loss, lambda: getattr(self.checkpointer, "path", None), check_grads=False)
+        self.guard = FiniteGuard(self.loss, lambda: self.good_checkpoint, check_grads=False)
+        self.good_checkpoint = None  # the checkpoint this run wrote or resumed from (a stale file is not one)
 
     # -- data ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -144,6 +145,7 @@ class CEMTrainer:
             if self.checkpointer is None or not self.checkpointer.exists():
                 raise FileNotFoundError("resume=True but there is no checkpoint to resume from.")
             self.load_state_dict(self.checkpointer.load())
+            self.good_checkpoint = getattr(self.checkpointer, "path", None)
         while self.epoch < epochs:
             m = self.run_epoch()
             self._check_finite(m)
@@ -154,5 +156,6 @@ class CEMTrainer:
                       f"ω={m['safety_weight']:.3f} kl={m['kl']:.3f} steps={m['kept_steps']} "
                       f"({m['epoch_seconds']:.1f}s)", flush=True)
             if self.checkpointer is not None and (self.epoch % self.checkpoint_every == 0 or self.epoch == epochs):
-                self.checkpointer.save(self.state_dict())
+                saved = self.checkpointer.save(self.state_dict())
+                self.good_checkpoint = saved if saved is not None else getattr(self.checkpointer, "path", None)
         return self

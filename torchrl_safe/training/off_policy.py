@@ -98,7 +98,8 @@ class OffPolicyTrainer:
     def __post_init__(self):
         self.checkpointer = Checkpointer(self.run_dir)
         # Stops at the first non-finite loss, gradient or weight (see torchrl_safe.training.guard).
-        self.guard = FiniteGuard(self.loss, lambda: getattr(self.checkpointer, "path", None))
+        self.guard = FiniteGuard(self.loss, lambda: self.good_checkpoint)
+        self.good_checkpoint = None  # the checkpoint this run wrote or resumed from (a stale file is not one)
         self.frames = 0
         self.updates = 0
         self.resumes = 0
@@ -123,7 +124,8 @@ class OffPolicyTrainer:
 
     def save_checkpoint(self):
         self.guard.check_weights(self.frames, self.updates)
-        return self.checkpointer.save(self.state_dict())
+        self.good_checkpoint = self.checkpointer.save(self.state_dict())
+        return self.good_checkpoint
 
     def load_checkpoint(self) -> int:
         """Restore the last checkpoint; returns its frame count."""
@@ -183,6 +185,7 @@ class OffPolicyTrainer:
         s = self.schedule
         if resume:
             self.load_checkpoint()
+            self.good_checkpoint = getattr(self.checkpointer, "path", None)
         remaining = s.total_frames - self.frames
         if remaining <= 0:
             return self
