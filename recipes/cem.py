@@ -68,7 +68,7 @@ from torchrl_safe.training.config import (  # noqa: E402
     validate_sac_algo,
     validate_schedule,
 )
-from torchrl_safe.training.run_settings import check_run_settings  # noqa: E402
+from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.transforms import KNNIntrinsicReward, RewardFree  # noqa: E402
 
@@ -359,6 +359,7 @@ def main(cfg: DictConfig) -> dict:
         run_dir = Path(HydraConfig.get().runtime.output_dir)
         check_run_settings(cfg, "cem", checkpoints=[run_dir / "checkpoint.pt"])
     except ConfigError as err:
+        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
     return run_exploration(plain, run_dir)
 

@@ -50,7 +50,7 @@ from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
 from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
-from torchrl_safe.training.run_settings import check_run_settings  # noqa: E402
+from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
@@ -406,6 +406,7 @@ def main(cfg: DictConfig) -> dict:
         parts = {"guide": ["guide"], "student": ["student"], "all": ["guide", "student"]}[cfg.stage]
         check_run_settings(cfg, "sagui", checkpoints=[out / p / "checkpoint.pt" for p in parts])
     except ConfigError as err:
+        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     torch.manual_seed(cfg.seed)

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from torchrl_safe.modules import collection_policy, save_policy  # noqa: E402
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
-from torchrl_safe.training.run_settings import check_run_settings  # noqa: E402
+from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
@@ -57,6 +57,7 @@ def main(cfg: DictConfig) -> dict:
         validate_wcsac_config(cfg)
         check_run_settings(cfg, "wcsac", checkpoints=[Path(HydraConfig.get().runtime.output_dir) / "checkpoint.pt"])
     except ConfigError as err:
+        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     torch.manual_seed(cfg.seed)

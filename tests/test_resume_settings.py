@@ -106,3 +106,16 @@ def test_changed_settings_compares_types_and_absent_keys():
     new = flat_settings({"a": 1.0, "b": {"c": [1, 2], "d": 3}, "logger": {"backend": "none"}})
     refused, accepted = changed_settings(old, new, ["logger."])
     assert refused == {"a": (1, 1.0), "b.d": ("(absent)", 3)} and accepted == {"logger.backend": ("csv", "none")}
+
+
+@pytest.mark.parametrize("launch, message", [
+    (["resume=true", "+alpah=0.5"], "'alpah' is not a setting of wcsac"),
+    (["resume=true", "alpha=nan"], "alpha=nan is not allowed"),
+    (["alpha=2"], "alpha=2 is not allowed"),  # a fresh launch into the directory, refused: the run stays described
+])
+def test_a_launch_refused_by_validation_leaves_the_run_dir_as_it_was(finished_run, launch, message):
+    before = _snapshot(finished_run)
+    proc = _wcsac(finished_run, *launch)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 1 and message in out, out[-3000:]
+    assert _snapshot(finished_run) == before

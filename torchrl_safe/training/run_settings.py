@@ -126,6 +126,32 @@ def _hydra_texts(hydra_dir: Path | None) -> dict:
     return {name: (hydra_dir / name).read_text() for name in HYDRA_FILES if (hydra_dir / name).exists()}
 
 
+def restore_hydra_files(run_dir=None, hydra_dir=None) -> bool:
+    """Put back the ``.hydra`` files of the run that ``run_dir`` holds (after a refused launch).
+
+    Hydra rewrites them at every launch, before the recipe can check anything; a launch refused by
+    validation (a typo, a NaN) must not leave them describing settings that never ran. Returns
+    whether there was a recorded run to restore.
+    """
+    if run_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        if not HydraConfig.initialized():
+            return False
+        run_dir = HydraConfig.get().runtime.output_dir
+    hydra_dir = Path(hydra_dir) if hydra_dir is not None else _hydra_dir()
+    path = Path(run_dir) / SETTINGS_NAME
+    if hydra_dir is None or not path.exists():
+        return False
+    try:
+        texts = json.loads(path.read_text()).get("hydra_files", {})
+    except ValueError:
+        return False
+    for name, text in texts.items():
+        _write_text(hydra_dir / name, text)
+    return bool(texts)
+
+
 def _fmt(value) -> str:
     return value if value == "(absent)" else json.dumps(value)
 
@@ -178,9 +204,7 @@ def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (
     refused, accepted = changed_settings(old, settings, allowed_changes(recipe, old))
     accepted.pop("resume", None)
     if refused:
-        if hydra_dir is not None:  # Hydra already wrote this launch's files: put back those of the run
-            for name, text in stored.get("hydra_files", {}).items():
-                _write_text(hydra_dir / name, text)
+        restore_hydra_files(run_dir, hydra_dir)  # Hydra already wrote this launch's files: put back the run's
         lines = "; ".join(f"{k}: {_fmt(a)} -> {_fmt(b)}" for k, (a, b) in refused.items())
         allowed = ", ".join(a.rstrip(".") + ("*" if a.endswith(".") else "") for a in allowed_changes(recipe, old))
         raise ResumeError(
