@@ -24,11 +24,10 @@ from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
 def validate_aggregate_config(cfg) -> None:
     """Check every setting's value (raises :class:`ConfigError`); ``main`` checks the keys first."""
     group_out = cfg.group_out
-    if not OmegaConf.is_list(group_out) and not isinstance(group_out, (list, tuple)) \
-            or any(not isinstance(g, str) or not g for g in group_out):
-        raise ConfigError(f"group_out={OmegaConf.to_container(group_out) if OmegaConf.is_config(group_out) else group_out!r}"
-                          " is not allowed: it must be a list of override names, e.g. group_out=[seed] or "
-                          "group_out=[seed,eval_episodes].")
+    shown = OmegaConf.to_container(group_out) if OmegaConf.is_config(group_out) else group_out
+    if not isinstance(shown, (list, tuple)) or any(not isinstance(g, str) or not g for g in shown):
+        raise ConfigError(f"group_out={shown!r} is not allowed: it must be a list of override names, e.g. "
+                          "group_out=[seed] or group_out=[seed,eval_episodes].")
     if cfg.sweep_dir is not None and not isinstance(cfg.sweep_dir, str):
         raise ConfigError(f"sweep_dir={cfg.sweep_dir!r} is not allowed: it must be a directory path.")
 
