@@ -25,6 +25,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe.objectives.cem import CEMLoss, KNNTrustRegion, mean_episode_cost
+from torchrl_safe.training.guard import FiniteGuard, check_values
 
 
 @dataclass
@@ -67,6 +68,9 @@ class CEMTrainer:
         self.epoch = 0
         self.frames = 0
         self.history: list[dict] = []
+        # Stops at the first epoch with a non-finite metric or weight (torchrl_safe.training.guard).
+        self.guard = FiniteGuard(self.loss, lambda: self.good_checkpoint, check_grads=False)
+        self.good_checkpoint = None  # the checkpoint this run wrote or resumed from (a stale file is not one)
 
     # -- data ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -110,6 +114,12 @@ class CEMTrainer:
         self.history.append(metrics)
         return metrics
 
+    def _check_finite(self, metrics: dict) -> None:
+        """Stop at an epoch whose metrics or weights are NaN/inf (MEPOL's value_loss is NaN by design)."""
+        checked = {k: v for k, v in metrics.items() if self.loss.uses_cost or k != "value_loss"}
+        check_values(checked, self.guard, self.frames, self.epoch)
+        self.guard.check_weights(self.frames, self.epoch, "epoch")
+
     # -- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
         state = {
@@ -142,8 +152,10 @@ class CEMTrainer:
             if self.checkpointer is None or not self.checkpointer.exists():
                 raise FileNotFoundError("resume=True but there is no checkpoint to resume from.")
             self.load_state_dict(self.checkpointer.load())
+            self.good_checkpoint = getattr(self.checkpointer, "path", None)
         while self.epoch < epochs:
             m = self.run_epoch()
+            self._check_finite(m)
             if self.log is not None:
                 self.log(self.frames, m)
             if self.progress and (self.epoch % self.print_every == 0 or self.epoch == epochs):
@@ -151,5 +163,6 @@ class CEMTrainer:
                       f"ω={m['safety_weight']:.3f} kl={m['kl']:.3f} steps={m['kept_steps']} "
                       f"({m['epoch_seconds']:.1f}s)", flush=True)
             if self.checkpointer is not None and (self.epoch % self.checkpoint_every == 0 or self.epoch == epochs):
-                self.checkpointer.save(self.state_dict())
+                saved = self.checkpointer.save(self.state_dict())
+                self.good_checkpoint = saved if saved is not None else getattr(self.checkpointer, "path", None)
         return self
