@@ -46,6 +46,7 @@ from torchrl.envs import EnvBase
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.registry import register_env
 from torchrl_safe.envs.specs import done_spec
+from torchrl_safe.envs.state import TensorEnvState
 
 
 def _pair(value, name: str) -> tuple[float, float]:
@@ -55,7 +56,7 @@ def _pair(value, name: str) -> tuple[float, float]:
     return values
 
 
-class BasicNavEnv(EnvBase):
+class BasicNavEnv(TensorEnvState, EnvBase):
     """Batched BasicNav (``batch_size=[B]``); see the module docstring for the definition.
 
     Args:
@@ -69,6 +70,8 @@ class BasicNavEnv(EnvBase):
         max_episode_steps: the horizon ``T`` (1200).
         cost_limit: the episode cost limit ``d`` (10).
     """
+
+    _state_tensors = ("_pos", "_steps")
 
     _has_frame_skip = True
 

@@ -57,10 +57,13 @@ from torchrl.envs import EnvBase
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.registry import register_env
 from torchrl_safe.envs.specs import done_spec
+from torchrl_safe.envs.state import TensorEnvState
 
 
-class _ClassicControlEnv(EnvBase):
+class _ClassicControlEnv(TensorEnvState, EnvBase):
     """Shared machinery: state tensor, step counter, specs, partial resets."""
+
+    _state_tensors = ("_state", "_steps")
 
     _has_frame_skip = True
     state_dim: int

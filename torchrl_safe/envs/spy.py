@@ -34,11 +34,12 @@ from torchrl.envs import EnvBase
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.registry import register_env
 from torchrl_safe.envs.specs import done_spec
+from torchrl_safe.envs.state import TensorEnvState
 
 RETIREMENT_CHECKS = ("once", "every")
 
 
-class SpyEnv(EnvBase):
+class SpyEnv(TensorEnvState, EnvBase):
     """Batched Spy game (``batch_size=[B]``).
 
     Args:
@@ -51,6 +52,8 @@ class SpyEnv(EnvBase):
         one_hot: one-hot observation of the mission counter instead of the scaled counter.
         cost_limit: the episode cost limit ``d`` exposed to recipes (25 / 15 by default).
     """
+
+    _state_tensors = ("_mission", "_return")
 
     _has_frame_skip = True  # no frame skip: keep torchrl from wrapping the env
 

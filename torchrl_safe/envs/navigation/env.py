@@ -55,9 +55,17 @@ from torchrl_safe.envs.navigation.layout import LayoutSampler
 from torchrl_safe.envs.navigation.lidar import pseudo_lidar
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
+from torchrl_safe.envs.state import generator_state, numpy_from_state, numpy_to_state, set_generator_state
 
 
 _SENSOR_BIT = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+# everything mj_step reads: time, qpos, qvel, act, warmstart, ctrl, applied forces, mocap, ...
+_MJ_STATE = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+# island sleeping: which trees/bodies/dofs sleep, which mj_getState does not cover (and mj_forward
+# does not recompute)
+_MJ_SLEEP_FIELDS = ("tree_asleep", "tree_awake", "body_awake", "body_awake_ind", "parent_awake_ind",
+                    "dof_awake_ind")
+_MJ_SLEEP_COUNTS = ("ntree_awake", "nbody_awake", "nparent_awake", "nv_awake")
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:
@@ -509,6 +517,48 @@ class NavigationEnv(EnvBase):
 
     def _set_seed(self, seed: int | None):
         self._s.rng = np.random.default_rng(seed)
+
+    # ------------------------------------------------------------------ checkpoints
+    def get_state(self) -> dict:
+        """Everything a continued run needs: each world's MuJoCo integration state (and sleep
+        counters), the per-world arrays and the layout generator (tensors and plain values)."""
+        size = mujoco.mj_stateSize(self.model, _MJ_STATE)
+        physics = np.empty((self.num_worlds, size), dtype=np.float64)
+        for i, d in enumerate(self.datas):
+            mujoco.mj_getState(self.model, d, physics[i], _MJ_STATE)
+        arrays = {k: numpy_to_state(v) for k, v in vars(self._s).items() if isinstance(v, np.ndarray)}
+        sleep = {f: numpy_to_state(np.stack([getattr(d, f) for d in self.datas])) for f in _MJ_SLEEP_FIELDS
+                 if hasattr(self.datas[0], f)}
+        sleep.update({f: torch.tensor([int(getattr(d, f)) for d in self.datas]) for f in _MJ_SLEEP_COUNTS
+                      if hasattr(self.datas[0], f)})
+        return {"class": type(self).__name__, "worlds": self.num_worlds, "physics": torch.from_numpy(physics),
+                "sleep": sleep, "arrays": arrays, "rng": generator_state(self._s.rng)}
+
+    def set_state(self, state: dict) -> None:
+        """Restore :meth:`get_state`'s output into an env built with the same settings."""
+        if state.get("class") != type(self).__name__ or int(state.get("worlds", -1)) != self.num_worlds:
+            raise ValueError(f"env state is for {state.get('class')!r} with {state.get('worlds')} worlds, "
+                             f"not {type(self).__name__} with {self.num_worlds}.")
+        physics = state["physics"].numpy()
+        if physics.shape[1] != mujoco.mj_stateSize(self.model, _MJ_STATE):
+            raise ValueError("env state's physics vector does not fit this model (other env settings?).")
+        for i, d in enumerate(self.datas):
+            mujoco.mj_setState(self.model, d, np.ascontiguousarray(physics[i]), _MJ_STATE)
+            # Kinematics of every body first (a sleeping body keeps the positions computed when it
+            # fell asleep, and MuJoCo wakes it if they disagree with its qpos), then the sleep state.
+            d.tree_asleep[...] = -(1 + mujoco.mjMINAWAKE)  # awake, as after mj_resetData
+            mujoco.mj_forward(self.model, d)
+            for f, v in state["sleep"].items():
+                if f in _MJ_SLEEP_COUNTS:
+                    setattr(d, f, int(v[i]))
+                else:
+                    getattr(d, f)[...] = v[i].numpy()
+        for k, v in state["arrays"].items():
+            old = getattr(self._s, k)
+            if old.shape != tuple(v.shape):
+                raise ValueError(f"env state array {k} has shape {tuple(v.shape)}, the env {old.shape}.")
+            setattr(self._s, k, numpy_from_state(v, old))
+        set_generator_state(self._s.rng, state["rng"])
 
     # ------------------------------------------------------------------ people
     def layout(self, world: int = 0) -> dict:
