@@ -31,6 +31,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E4
 from torchrl.modules import MLP, ValueOperator  # noqa: E402
 
 from torchrl_safe.envs import available_envs, make_env  # noqa: E402
+from torchrl_safe.io import FileFormatError, atomic_write_text  # noqa: E402
 from torchrl_safe.estimators import KNNEntropyEstimator  # noqa: E402
 from torchrl_safe.exploration import CEMTrainer, coverage, density_view, plot_state_density  # noqa: E402
 from torchrl_safe.modules import (  # noqa: E402
@@ -52,6 +53,7 @@ from torchrl_safe.training import (  # noqa: E402
     build_optimizer,
     build_replay,
     build_target_updater,
+    checkpoint_frames,
     configure_cpu,
 )
 from torchrl_safe.training.config import require_choice, require_number, validate_schedule  # noqa: E402
@@ -207,7 +209,7 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
     if cfg["resume"]:
         if not checkpointer.exists():
             raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
-        resume_frames = int(torch.load(checkpointer.path, map_location="cpu", weights_only=False)["frames"])
+        resume_frames = checkpoint_frames(run_dir)
     logger = RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="cem",
                        project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames)
     print(f"{algo['name']} on {name}: T={cfg['horizon']}, {cfg['num_trajectories']} trajectories/epoch, "
@@ -244,14 +246,14 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
         ckpt = Checkpointer(run_dir)
         if not ckpt.exists():
             raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
-        resume_frames = int(torch.load(ckpt.path, map_location="cpu", weights_only=False)["frames"])
+        resume_frames = checkpoint_frames(run_dir)
     print(f"{algo['name']} on {cfg['env']['name']}: {cfg['total_frames']} frames, d={cfg['cost_limit']:g} "
           f"(per-step discounted d̄={d_bar:.4f}); run dir {run_dir}")
-    eval_seed = [cfg["seed"] + 20_000]
+    eval_seed = EvalSeed(cfg["seed"] + 20_000)
 
     def evaluate(_episodes):
-        eval_seed[0] += 1
-        return evaluate_exploration(cfg, actor, eval_seed[0])
+        eval_seed.value += 1
+        return evaluate_exploration(cfg, actor, eval_seed.value)
 
     trainer = OffPolicyTrainer(
         make_env=make, policy=collection_policy(actor), loss=loss, optimizer=build_optimizer(loss, algo["lr"]),
@@ -260,13 +262,26 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
         schedule=schedule, run_dir=str(run_dir), seed=cfg["seed"],
         logger=RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="cem",
                          project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames),
-        evaluate=evaluate, eval_episodes=cfg["num_trajectories"],
+        evaluate=evaluate, eval_episodes=cfg["num_trajectories"], extra_state={"eval_seed": eval_seed},
     )
     trainer.train(resume=cfg["resume"])
     save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
                 env=cfg["env"]["name"], overrides=cfg["env"].get("overrides", {}), algo=algo["name"],
                 frames=trainer.frames)
     return {"frames": trainer.frames}
+
+
+class EvalSeed:
+    """The seed of the next periodic evaluation env (checkpointed, so a resumed run draws the same ones)."""
+
+    def __init__(self, value: int):
+        self.value = int(value)
+
+    def state_dict(self) -> dict:
+        return {"value": self.value}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.value = int(state["value"])
 
 
 def run_exploration(cfg: dict, run_dir) -> dict:
@@ -288,7 +303,7 @@ def run_exploration(cfg: dict, run_dir) -> dict:
     final = evaluate_exploration(cfg, actor, cfg["seed"] + 10_000, run_dir,
                                  title=f"{cfg['algo']['name']} on {cfg['env']['name']}")
     final.update(info)
-    (run_dir / "final.json").write_text(json.dumps(final, indent=2))
+    atomic_write_text(run_dir / "final.json", json.dumps(final, indent=2))
     print("final: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in final.items()))
     return final
 
@@ -299,7 +314,10 @@ def main(cfg: DictConfig) -> dict:
         plain = resolve_config(cfg)
     except ConfigError as err:
         raise SystemExit(f"Invalid configuration: {err}") from None
-    return run_exploration(plain, Path(HydraConfig.get().runtime.output_dir))
+    try:
+        return run_exploration(plain, Path(HydraConfig.get().runtime.output_dir))
+    except FileFormatError as err:  # a checkpoint or policy file that is not what it should be
+        raise SystemExit(f"Refused: {err}") from None
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl_safe.evaluation import format_metrics_table  # noqa: E402
+from torchrl_safe.io import FileFormatError  # noqa: E402
 from torchrl_safe.modules import load_policy  # noqa: E402
 from torchrl_safe.training import build_eval_env, episode_cost_limit, evaluate_policy  # noqa: E402
 
@@ -31,7 +32,10 @@ def main(cfg: DictConfig) -> dict:
     if cfg.episodes < 1:
         raise SystemExit(f"episodes={cfg.episodes} is not allowed: it must be >= 1.")
     run_cfg = OmegaConf.load(config_path)
-    actor, _ = load_policy(run_dir / "policy.pt")
+    try:
+        actor, _ = load_policy(run_dir / "policy.pt")
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
     env = build_eval_env(run_cfg.env, seed=cfg.seed, num_envs=cfg.num_envs)
     alpha = run_cfg.get("alpha", None)
     metrics = evaluate_policy(env, actor, cfg.episodes, episode_cost_limit(run_cfg), run_dir=cfg.out_dir or run_dir,

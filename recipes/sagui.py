@@ -39,7 +39,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from torchrl_safe.collectors import MODES, GuideStudentPolicy, MixtureReplay, add_switch_state  # noqa: E402
 from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
+from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table, plot_training_curves, run_episodes  # noqa: E402
+from torchrl_safe.io import FileFormatError, atomic_write_text, read_json  # noqa: E402
 from torchrl_safe.modules import (  # noqa: E402
     build_state_action_critic,
     collection_policy,
@@ -231,7 +233,10 @@ def train_guide(cfg, run_dir: Path) -> Path:
 
 # -- student (Algorithm 4) -----------------------------------------------------------------------
 def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
-    guide, spec = load_policy(guide_file(guide_path))
+    try:
+        guide, spec = load_policy(guide_file(guide_path))
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: guide={guide_path}: {err}") from None
     guide.requires_grad_(False)
     guide_keys = spec["observation_keys"] or ["observation"]
     name, num_envs = cfg.env.name, cfg.env.num_envs
@@ -300,7 +305,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     resume_frames = checkpoint_frames(run_dir) if cfg.resume else None
     curves: list[dict] = []
     if resume_frames is not None and (run_dir / "curves.json").exists():
-        rows = json.loads((run_dir / "curves.json").read_text())["rows"]
+        rows = read_json(run_dir / "curves.json", "the curves.json a SaGui student run writes")["rows"]
         curves = [r for r in rows if r["frames"] <= resume_frames]
 
     def test_epoch(_episodes: int) -> dict:
@@ -319,7 +324,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
                        test_behaviour_return=float(behaviour.returns.mean()),
                        test_behaviour_cost=float(behaviour.costs.mean()))
         curves.append(row)
-        (run_dir / "curves.json").write_text(json.dumps({"cost_limit": d, "rows": curves}, indent=1))
+        atomic_write_text(run_dir / "curves.json", json.dumps({"cost_limit": d, "rows": curves}, indent=1))
         print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
         return {k: v for k, v in row.items() if k != "frames"}
 
@@ -342,7 +347,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
                          resume_frames=resume_frames),
         evaluate=test_epoch,
         eval_episodes=cfg.test_episodes,
-        extra_state={"policy": policy},
+        extra_state={"policy": policy, "test_plain": EnvCheckpoint(test_plain), "test_switch": EnvCheckpoint(test_switch)},
         postfix={"ω": "safety_weight", "w": "kl_weight"},
     )
     trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
@@ -367,10 +372,13 @@ def main(cfg: DictConfig) -> dict:
     torch.manual_seed(cfg.seed)
     configure_cpu(cfg.threads)
     guide = Path(cfg.guide) if cfg.guide else None
-    if cfg.stage in ("guide", "all"):
-        guide = train_guide(cfg, run_dir / "guide")
-    if cfg.stage in ("student", "all"):
-        return train_student(cfg, guide, run_dir / "student")
+    try:
+        if cfg.stage in ("guide", "all"):
+            guide = train_guide(cfg, run_dir / "guide")
+        if cfg.stage in ("student", "all"):
+            return train_student(cfg, guide, run_dir / "student")
+    except FileFormatError as err:  # a checkpoint, policy or curves file that is not what it should be
+        raise SystemExit(f"Refused: {err}") from None
     return {}
 
 

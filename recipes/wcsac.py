@@ -22,6 +22,8 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
+from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
+from torchrl_safe.io import FileFormatError  # noqa: E402
 from torchrl_safe.modules import collection_policy, save_policy  # noqa: E402
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training import (  # noqa: E402
@@ -83,8 +85,12 @@ def main(cfg: DictConfig) -> dict:
                          resume_frames=_checkpoint_frames(run_dir) if cfg.resume else None),
         evaluate=lambda n: _summary(evaluate_policy(eval_env, actor, n, d, alpha=cfg.alpha)),
         eval_episodes=cfg.schedule.eval_episodes_during_training,
+        extra_state={"eval_env": EnvCheckpoint(eval_env)},  # periodic evaluations advance it
     )
-    trainer.train(resume=cfg.resume)
+    try:
+        trainer.train(resume=cfg.resume)
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
     save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=["observation"],
                 env=cfg.env.name, frames=trainer.frames)
 
@@ -101,7 +107,10 @@ def _summary(metrics: dict) -> dict:
 
 
 def _checkpoint_frames(run_dir: Path) -> int:
-    frames = checkpoint_frames(run_dir)
+    try:
+        frames = checkpoint_frames(run_dir)
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
     if frames is None:
         raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
     return frames

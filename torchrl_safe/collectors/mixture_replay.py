@@ -14,7 +14,9 @@ import math
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
+
+from torchrl_safe.replay_storage import CompactTensorStorage  # checkpoints hold the filled rows only
 
 from torchrl_safe.collectors.switch_policy import GUIDE_ACTED_KEY
 
@@ -56,8 +58,8 @@ class MixtureReplay:
         self.capacity = int(capacity)
         self.student_fraction = float(student_fraction)
         self.split_key = split_key
-        self.student = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity, device=device))
-        self.guide = TensorDictReplayBuffer(storage=LazyTensorStorage(self.capacity, device=device))
+        self.student = TensorDictReplayBuffer(storage=CompactTensorStorage(self.capacity, device=device))
+        self.guide = TensorDictReplayBuffer(storage=CompactTensorStorage(self.capacity, device=device))
 
     def split_counts(self, batch_size: int) -> tuple[int, int]:
         """``(student, guide)`` sample counts of a batch of ``batch_size``."""

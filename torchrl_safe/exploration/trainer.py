@@ -17,6 +17,7 @@ entropy), ``entropy_after`` (the importance-weighted estimate at the new paramet
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -24,7 +25,9 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_safe.envs.state import env_state, set_env_state
 from torchrl_safe.objectives.cem import CEMLoss, KNNTrustRegion, mean_episode_cost
+from torchrl_safe.training.checkpoint import maybe_kill_for_test
 
 
 @dataclass
@@ -114,9 +117,13 @@ class CEMTrainer:
         }
         if self.value_optimizer is not None:
             state["value_optimizer"] = self.value_optimizer.state_dict()
-        rng = getattr(getattr(self.env, "base_env", self.env), "_rng", None)
-        if isinstance(rng, torch.Generator):
-            state["env_rng"] = rng.get_state()
+        env = env_state(self.env)  # the full env state: a resumed run continues exactly
+        if env is not None:
+            state["env"] = env
+        else:
+            rng = getattr(getattr(self.env, "base_env", self.env), "_rng", None)
+            if isinstance(rng, torch.Generator):
+                state["env_rng"] = rng.get_state()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -125,6 +132,11 @@ class CEMTrainer:
         self.trust_region.optimizer.load_state_dict(state["policy_optimizer"])
         if self.value_optimizer is not None:
             self.value_optimizer.load_state_dict(state["value_optimizer"])
+        if state.get("env") is not None:
+            set_env_state(self.env, state["env"])
+            return
+        warnings.warn(f"{type(self.env).__name__}: the checkpoint holds no env state, so the resumed run "
+                      "continues from a re-seeded env and will differ from an uninterrupted run.", stacklevel=2)
         rng = getattr(getattr(self.env, "base_env", self.env), "_rng", None)
         if "env_rng" in state and isinstance(rng, torch.Generator):
             rng.set_state(state["env_rng"])
@@ -145,4 +157,5 @@ class CEMTrainer:
                       f"({m['epoch_seconds']:.1f}s)", flush=True)
             if self.checkpointer is not None and (self.epoch % self.checkpoint_every == 0 or self.epoch == epochs):
                 self.checkpointer.save(self.state_dict())
+            maybe_kill_for_test(self.frames)
         return self

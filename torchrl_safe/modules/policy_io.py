@@ -12,6 +12,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_safe.io import FileFormatError, atomic_torch_save, require_mapping, safe_torch_load
 from torchrl_safe.modules.networks import build_tanh_normal_actor
 
 POLICY_FORMAT = "torchrl_safe.policy/1"
@@ -45,22 +46,36 @@ def save_policy(path, actor: torch.nn.Module, kind: str, net: dict, observation_
         "metadata": metadata,
         "state_dict": actor.state_dict(),
     }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-    return path
+    return atomic_torch_save(payload, path)
 
 
 def load_policy(path):
-    """Rebuild a saved actor. Returns ``(actor, spec)``, ``spec`` being the file's description."""
+    """Rebuild a saved actor. Returns ``(actor, spec)``, ``spec`` being the file's description.
+
+    The file is read with ``weights_only=True`` (a crafted pickle never runs) and checked
+    before anything is built: a file that is not a policy file raises :class:`FileFormatError`
+    naming it and what was expected.
+    """
     path = Path(path)
     if path.is_dir():
         path = path / "policy.pt"
+    expected = f"a torchrl-safe policy file (format {POLICY_FORMAT!r}, written by save_policy)"
     if not path.exists():
-        raise FileNotFoundError(f"No policy file at {path} (expected a policy.pt written by save_policy).")
-    payload = torch.load(path, map_location="cpu", weights_only=False)
+        raise FileNotFoundError(f"No policy file at {path} (expected {expected}).")
+    payload = safe_torch_load(path, expected)
+    require_mapping(payload, path, expected, ("format",))
     if payload.get("format") != POLICY_FORMAT:
-        raise ValueError(f"{path} is not a torchrl-safe policy file (format={payload.get('format')!r}).")
-    actor = _BUILDERS[payload["kind"]](**payload["net"])
-    actor.load_state_dict(payload["state_dict"])
+        raise FileFormatError(f"{path} is not {expected}: its format is {payload.get('format')!r}.")
+    require_mapping(payload, path, expected, ("kind", "net", "state_dict", "observation_keys", "metadata"))
+    if payload["kind"] not in _BUILDERS:
+        raise FileFormatError(f"{path} holds a policy of kind {payload['kind']!r}; known kinds: {sorted(_BUILDERS)}.")
+    if not isinstance(payload["net"], dict) or not isinstance(payload["state_dict"], dict):
+        raise FileFormatError(f"{path} is not {expected}: its 'net' or 'state_dict' is not a dict.")
+    try:
+        actor = _BUILDERS[payload["kind"]](**payload["net"])
+        actor.load_state_dict(payload["state_dict"])
+    except (TypeError, ValueError, RuntimeError, KeyError) as err:
+        first = str(err).strip().splitlines()[0][:300] if str(err).strip() else type(err).__name__
+        raise FileFormatError(f"{path}: its weights do not fit the {payload['kind']} network it describes "
+                              f"({first}).") from None
     return actor, {k: v for k, v in payload.items() if k != "state_dict"}

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 from omegaconf import OmegaConf
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import Compose, EnvBase, RewardSum, TransformedEnv
 from torchrl.objectives import SACLoss
 
@@ -17,6 +17,7 @@ from torchrl_safe.envs import make_env
 from torchrl_safe.modules import build_state_action_critic, build_tanh_normal_actor
 from torchrl_safe.objectives import FusedSoftUpdate, WCSACLoss
 from torchrl_safe.objectives.builders import make_cost_critic
+from torchrl_safe.replay_storage import CompactTensorStorage
 from torchrl_safe.transforms import EpisodeCost
 
 
@@ -147,5 +148,5 @@ def build_target_updater(loss, tau: float) -> FusedSoftUpdate:
 
 
 def build_replay(buffer_size: int, batch_size: int) -> TensorDictReplayBuffer:
-    """A uniform tensordict replay buffer in memory."""
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(buffer_size), batch_size=batch_size)
+    """A uniform tensordict replay buffer in memory (its checkpoint holds the filled rows only)."""
+    return TensorDictReplayBuffer(storage=CompactTensorStorage(buffer_size), batch_size=batch_size)

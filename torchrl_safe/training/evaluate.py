@@ -9,6 +9,7 @@ import torch
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_safe.envs import make_env
+from torchrl_safe.io import atomic_torch_save, atomic_write_text
 from torchrl_safe.training.builders import env_overrides
 from torchrl_safe.evaluation import (
     DEFAULT_ALPHAS,
@@ -49,8 +50,8 @@ def evaluate_policy(
     if run_dir is not None:
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "eval.json").write_text(json.dumps(metrics, indent=2))
-        torch.save({"returns": eps.returns, "costs": eps.costs, "lengths": eps.lengths}, run_dir / "episodes.pt")
+        atomic_write_text(run_dir / "eval.json", json.dumps(metrics, indent=2))
+        atomic_torch_save({"returns": eps.returns, "costs": eps.costs, "lengths": eps.lengths}, run_dir / "episodes.pt")
         plot_cost_distribution({label: eps.costs}, cost_limit, run_dir / "cost_distribution.png", alpha=alpha)
     return metrics
 

@@ -11,23 +11,30 @@ checkpoints on the side::
         log / evaluate / checkpoint when due
 
 Resuming restores networks, optimizer, loss weights, replay buffer, counters, RNG and the
-log, then collects only the frames still missing.
+log, then collects only the frames still missing. Checkpoints are taken at batch boundaries
+and also hold the training env's full state (:func:`~torchrl_safe.envs.state.env_state`), the
+collector's carried-over tensordict (the last ``next`` observation it continues from, with the
+episode sums and trajectory ids) and its counters: a resumed run is then the uninterrupted run,
+bit for bit on CPU. An env whose state cannot be saved (a third-party env) is rebuilt with a new
+seed instead (``seed + 7919 * resumes``), with a warning that the run will differ.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from tqdm import tqdm
 
 from torchrl_safe.conventions import EPISODE_COST_KEY
-from torchrl_safe.training.checkpoint import Checkpointer
+from torchrl_safe.envs.state import env_state, set_env_state, supports_state
+from torchrl_safe.training.checkpoint import Checkpointer, maybe_kill_for_test, set_rng_state
 from torchrl_safe.training.run_log import RunLogger
 
 
@@ -61,8 +68,8 @@ class OffPolicyTrainer:
     """Train ``loss`` from data that ``policy`` collects in ``make_env(seed)``.
 
     Args:
-        make_env: builds the training env from a seed (called again on resume, with a new
-            seed, so resumed runs do not replay the same noise).
+        make_env: builds the training env from a seed (called again on resume with the same
+            seed, then restored to its saved state; an env that cannot be saved gets a new seed).
         policy: the module the collector runs (the actor, or e.g. a guide/student switch).
         loss: a LossModule whose ``loss*`` outputs are summed.
         optimizer, target_updater: updated after every gradient step.
@@ -102,6 +109,9 @@ class OffPolicyTrainer:
         self.recent_returns: deque = deque(maxlen=20)
         self.recent_costs: deque = deque(maxlen=20)
         self.episodes = 0
+        self._env = None
+        self._collector = None
+        self._resume_state: dict | None = None
 
     # -- checkpoints ---------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -116,7 +126,33 @@ class OffPolicyTrainer:
             "optimizer": self.optimizer.state_dict(),
             "replay": self.replay.state_dict(),
             "extra": {k: v.state_dict() for k, v in self.extra_state.items()},
+            "env": env_state(self._env) if self._env is not None else None,
+            "collector": self._collector_state(),
         }
+
+    def _collector_state(self) -> dict | None:
+        c = self._collector
+        if c is None:
+            return None
+        full = c.state_dict()
+        state = {k: full[k] for k in ("frames", "iter", "traj_pool", "collector_progress") if k in full}
+        carrier = c._carrier
+        state["carrier"] = {"data": carrier.to_dict(), "batch_size": list(carrier.batch_size)}
+        return state
+
+    def _restore_collector(self, collector, state: dict) -> None:
+        """Continue ``collector`` (just built on the restored env) from a saved batch boundary."""
+        collector.load_state_dict({k: v for k, v in state.items() if k != "carrier"}, strict=False)
+        carrier = collector._carrier
+        saved = TensorDict(state["carrier"]["data"], batch_size=state["carrier"]["batch_size"],
+                           device=carrier.device)
+        missing = set(carrier.keys(True, True)) - set(saved.keys(True, True))  # (saved also has the last action)
+        if missing:
+            raise ValueError("the checkpoint's collector state does not fit this env (other env settings?): "
+                             f"it lacks {sorted(map(str, missing))}.")
+        collector._carrier = saved
+        if "traj_pool" in state:  # load_state_dict drew fresh trajectory ids: undo that
+            collector._traj_pool.load_state_dict(state["traj_pool"])
 
     def save_checkpoint(self):
         return self.checkpointer.save(self.state_dict())
@@ -124,6 +160,7 @@ class OffPolicyTrainer:
     def load_checkpoint(self) -> int:
         """Restore the last checkpoint; returns its frame count."""
         state = self.checkpointer.load()
+        self._resume_state = state
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.replay.load_state_dict(state["replay"])
@@ -180,14 +217,33 @@ class OffPolicyTrainer:
         remaining = s.total_frames - self.frames
         if remaining <= 0:
             return self
-        env = self.make_env(self.seed + 7919 * self.resumes)
-        collector = Collector(
-            env,
-            self.policy,
-            frames_per_batch=s.frames_per_batch,
-            total_frames=remaining,
-            init_random_frames=max(0, s.init_random_frames - self.frames),
-        )
+        saved = self._resume_state if resume else None
+        exact = saved is not None and saved.get("env") is not None and saved.get("collector") is not None
+        if saved is not None and not exact:
+            warnings.warn(
+                f"{self.run_dir}: the checkpoint holds no env/collector state (the env cannot be saved), so the "
+                f"resumed run uses a freshly seeded env (seed {self.seed} + 7919 * {self.resumes}) and will differ "
+                "from an uninterrupted run.", stacklevel=2)
+        env = self.make_env(self.seed if saved is None or exact else self.seed + 7919 * self.resumes)
+        if not supports_state(env):
+            warnings.warn(f"{type(env).__name__} cannot save its state: a resumed run will not be exact.",
+                          stacklevel=2)
+        if exact:  # the same collector as the interrupted run, continued from its last batch boundary
+            collector = Collector(env, self.policy, frames_per_batch=s.frames_per_batch, total_frames=s.total_frames,
+                                  init_random_frames=s.init_random_frames)
+            set_env_state(env, saved["env"])
+            self._restore_collector(collector, saved["collector"])
+            set_rng_state(saved["rng"])  # building the collector drew random numbers
+        else:
+            collector = Collector(
+                env,
+                self.policy,
+                frames_per_batch=s.frames_per_batch,
+                total_frames=remaining,
+                init_random_frames=max(0, s.init_random_frames - self.frames),
+            )
+        self._env, self._collector = env, collector
+        self._resume_state = None
         bar = tqdm(total=s.total_frames, initial=self.frames, disable=not self.progress, dynamic_ncols=True,
                    desc="train")
         last_log = self.frames // s.log_every
@@ -214,10 +270,12 @@ class OffPolicyTrainer:
                 if s.checkpoint_every and self.frames // s.checkpoint_every > last_ckpt:
                     last_ckpt = self.frames // s.checkpoint_every
                     self.save_checkpoint()
+                maybe_kill_for_test(self.frames)
+            self.save_checkpoint()  # while the collector is alive: its state is part of the checkpoint
         finally:
             collector.shutdown()
             bar.close()
-        self.save_checkpoint()
+        self._env = self._collector = None
         return self
 
     def _episode_stats(self) -> dict:

@@ -3,16 +3,20 @@
 ``progress.csv`` holds one row per log point with every metric, written and flushed as
 training goes. On resume, rows written after the checkpoint being resumed are dropped
 (from it and from the CSV logger's files) so the continued run neither loses nor repeats
-rows.
+rows. Every rewrite (truncation, a new column) is atomic: the file is written whole to a
+temporary name, fsynced and renamed, so a kill leaves the old or the new file, never a cut one.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
 from pathlib import Path
 
 from torchrl.record.loggers import get_logger
+
+from torchrl_safe.io import atomic_write_text
 
 PROGRESS_NAME = "progress.csv"
 
@@ -27,11 +31,12 @@ def _truncate_csv(path: Path, max_step: int, step_column: int | str) -> None:
     header, body = (rows[0], rows[1:]) if isinstance(step_column, str) else (None, rows)
     col = header.index(step_column) if header else step_column
     kept = [r for r in body if r and float(r[col]) <= max_step]
-    with open(path, "w", newline="") as f:
-        writer = csv.writer(f)
-        if header:
-            writer.writerow(header)
-        writer.writerows(kept)
+    buf = io.StringIO(newline="")
+    writer = csv.writer(buf)
+    if header:
+        writer.writerow(header)
+    writer.writerows(kept)
+    atomic_write_text(path, buf.getvalue())
 
 
 class RunLogger:
@@ -78,10 +83,11 @@ class RunLogger:
         if self.columns is None or any(k not in self.columns for k in row):
             old = self.rows()
             self.columns = list(self.columns or []) + [k for k in row if k not in (self.columns or [])]
-            with open(self.path, "w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=self.columns, restval="nan")
-                writer.writeheader()
-                writer.writerows(old)
+            buf = io.StringIO(newline="")
+            writer = csv.DictWriter(buf, fieldnames=self.columns, restval="nan")
+            writer.writeheader()
+            writer.writerows(old)
+            atomic_write_text(self.path, buf.getvalue())
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow([row.get(c, math.nan) for c in self.columns])
         if self.logger is not None:
