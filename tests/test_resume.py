@@ -35,13 +35,13 @@ def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
             break
         time.sleep(0.02)
     assert proc.wait() == -signal.SIGKILL, "the run finished before it could be killed: " + proc.stderr.read()[-2000:]
-    killed_at = torch.load(ckpt, weights_only=False)["frames"]
+    killed_at = torch.load(ckpt, weights_only=True)["frames"]
     assert 0 < killed_at < total
     assert not (tmp_path / "eval.json").exists()
 
     done = subprocess.run(args + ["resume=true"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
-    state = torch.load(ckpt, weights_only=False)
+    state = torch.load(ckpt, weights_only=True)
     assert state["frames"] == total and state["resumes"] == 1
     assert state["replay"]["_writer"]["_cursor"] == total  # nothing collected twice or lost
     # Every log point appears exactly once, in order, across the kill.
