@@ -15,8 +15,8 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import tempfile
-import zipfile
 from pathlib import Path
 
 import torch
@@ -79,12 +79,13 @@ def safe_torch_load(path, expected: str, mmap: bool = False):
     try:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as err:  # a forbidden global: a crafted or foreign pickle
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        lines = [ln.strip() for ln in str(err).splitlines() if "Unsupported" in ln]
+        what = re.sub(r"\x1b\[[0-9;]*m", "", lines[0]).split(" Please use")[0][:200] if lines else \
+            "objects other than tensors and plain values"
         raise FileFormatError(
-            f"{path} is refused: it is not {expected} (it holds objects other than tensors and plain values, "
-            f"which are never unpickled: {first[:200]})."
+            f"{path} is refused: it is not {expected}; it holds objects that are never unpickled ({what})."
         ) from None
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError, AttributeError) as err:
+    except Exception as err:  # noqa: BLE001  (a damaged file makes torch fail in many ways: all mean the same)
         raise FileFormatError(
             f"{path} is not {expected}: it cannot be read as a torch file "
             f"({type(err).__name__}: {str(err).strip().splitlines()[0][:200] if str(err).strip() else ''}); "
