@@ -2,10 +2,11 @@ r"""Bytes and seconds per checkpoint of a ``wcsac.py env=pointgoal`` run at 5 00
 
 The recipe's pieces are built from its composed config (``conf/wcsac.yaml`` with
 ``env=pointgoal``: 2x256 networks, a replay buffer of ``schedule.buffer_size`` = 10^6 frames),
-the replay is filled by collection alone (random actions through torchrl's ``Collector``, as
-in the warm-up frames; no updates, which do not change the checkpoint's size), and then the
-trainer's own ``save_checkpoint`` is timed ``--repeats`` times (median). Bytes are the sum of
-every checkpoint file in the run directory after the save; "read frames" is the time of
+and the recipe's ``OffPolicyTrainer`` collects every frame as a warm-up (random-action) frame
+with no updates (updates do not change a checkpoint's size), so the replay fills quickly. Once
+all frames are in, the trainer's own ``save_checkpoint`` (everything a resume needs: networks,
+optimizer, replay, env and collector state) is timed ``--repeats`` times (median). Bytes are
+the size of the checkpoint file(s) in the run directory; "read frames" is the time of
 ``checkpoint_frames`` (the header read a resume starts with).
 
     PYTHONPATH=. python benchmarks/checkpoint_size.py [--frames 5000 50000] [--repeats 3]
@@ -25,8 +26,6 @@ from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
-from torchrl.collectors import Collector
-from torchrl.modules import RandomPolicy
 
 from torchrl_safe.modules import collection_policy
 from torchrl_safe.training import (
@@ -45,6 +44,22 @@ from torchrl_safe.training import (
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
+class _TimedTrainer(OffPolicyTrainer):
+    """The recipe's trainer, timing its checkpoint saves once all frames are in (``repeats`` saves)."""
+
+    repeats = 3
+    times: list
+
+    def save_checkpoint(self):
+        if self.frames < self.schedule.total_frames or self.times:
+            return None
+        for _ in range(self.repeats):
+            t0 = time.perf_counter()
+            path = super().save_checkpoint()
+            self.times.append(time.perf_counter() - t0)
+        return path
+
+
 def measure(frames: int, repeats: int, run_dir: Path) -> dict:
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(config_name="wcsac", overrides=["env=pointgoal", f"total_frames={frames}"])
@@ -52,35 +67,26 @@ def measure(frames: int, repeats: int, run_dir: Path) -> dict:
     env = build_env(cfg.env, seed=0)
     actor, _ = build_actor(env, cfg.network)
     loss, _ = build_loss(cfg, env, actor)
-    replay = build_replay(cfg.schedule.buffer_size, cfg.schedule.batch_size)
-    fpb = cfg.schedule.frames_per_batch
-    start = time.perf_counter()
-    collector = Collector(env, RandomPolicy(env.full_action_spec[env.action_key]), frames_per_batch=fpb,
-                          total_frames=frames)
-    for batch in collector:
-        replay.extend(batch.reshape(-1))
-    collector.shutdown()
-    collect_s = time.perf_counter() - start
-    trainer = OffPolicyTrainer(
+    # the recipe's replay and batch sizes; every frame a warm-up (random) frame, no updates
+    schedule = Schedule.from_config(frames, {**cfg.schedule, "init_random_frames": frames,
+                                             "update_after": frames + 1, "eval_every": 0,
+                                             "checkpoint_every": frames})
+    trainer = _TimedTrainer(
         make_env=lambda seed: build_env(cfg.env, seed=seed), policy=collection_policy(actor), loss=loss,
         optimizer=build_optimizer(loss, cfg.algo.lr), target_updater=build_target_updater(loss, cfg.algo.tau),
-        replay=replay, schedule=Schedule.from_config(frames, cfg.schedule), run_dir=str(run_dir), seed=0,
-        logger=RunLogger(run_dir, backend="none"), progress=False,
+        replay=build_replay(cfg.schedule.buffer_size, cfg.schedule.batch_size), schedule=schedule,
+        run_dir=str(run_dir), seed=0, logger=RunLogger(run_dir, backend="none"), progress=False,
     )
-    trainer.frames = frames
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        trainer.save_checkpoint()
-        times.append(time.perf_counter() - t0)
-    size = sum(f.stat().st_size for f in run_dir.iterdir() if f.is_file() and f.name.startswith("checkpoint")) + \
-        sum(f.stat().st_size for d in run_dir.iterdir() if d.is_dir() and d.name.startswith("checkpoint")
-            for f in d.rglob("*") if f.is_file())
+    trainer.repeats, trainer.times = repeats, []
+    start = time.perf_counter()
+    trainer.train()
+    total_s = time.perf_counter() - start
+    size = sum(f.stat().st_size for f in run_dir.iterdir() if f.is_file() and f.name.startswith("checkpoint"))
     t0 = time.perf_counter()
     assert checkpoint_frames(run_dir) == frames
     read_s = time.perf_counter() - t0
-    return {"frames": frames, "bytes": size, "save_s": statistics.median(times), "read_s": read_s,
-            "collect_s": collect_s, "filled": len(replay)}
+    return {"frames": frames, "bytes": size, "save_s": statistics.median(trainer.times), "read_s": read_s,
+            "total_s": total_s, "filled": len(trainer.replay)}
 
 
 def main():
