@@ -53,6 +53,13 @@ def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
     metrics = json.loads((tmp_path / "eval.json").read_text())
     assert metrics["episodes"] == 20 and set(metrics) >= {"expected_cost", "cvar", "expected_return", "cost_rate",
                                                           "violation_rate", "episodes", "intervals"}
+    # Killed at whatever moment (possibly mid-checkpoint), the resumed run is the uninterrupted run.
+    whole = tmp_path / "uninterrupted"
+    args[-1] = f"hydra.run.dir={whole}"
+    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (whole / "progress.csv").read_bytes() == (tmp_path / "progress.csv").read_bytes()
+    assert (whole / "eval.json").read_bytes() == (tmp_path / "eval.json").read_bytes()
 
 
 def test_resume_without_checkpoint_is_refused(tmp_path):
