@@ -17,11 +17,23 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from torchrl_safe.io import FileFormatError, atomic_write_text, read_json  # noqa: E402
+
 
 def _flat(metrics: dict) -> dict:
     out = {k: metrics[k] for k in ("expected_return", "expected_cost", "cost_rate", "violation_rate")}
     out.update({f"cvar_{a}": v for a, v in metrics["cvar"].items()})
     return out
+
+
+def _read_eval(path: Path) -> dict:
+    """The flat metrics of one run's ``eval.json``, or a ``FileFormatError`` naming the file."""
+    expected = "an eval.json written by a run's final evaluation"
+    metrics = read_json(path, expected)
+    try:
+        return _flat(metrics)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise FileFormatError(f"{path} is not {expected}: it lacks {err}.") from None
 
 
 def summarise(sweep_dir: Path, group_out=("seed",)) -> dict:
@@ -31,7 +43,7 @@ def summarise(sweep_dir: Path, group_out=("seed",)) -> dict:
         overrides_path = run / ".hydra" / "overrides.yaml"
         overrides = OmegaConf.to_container(OmegaConf.load(overrides_path)) if overrides_path.exists() else []
         key = ",".join(o for o in overrides if o.split("=")[0] not in group_out) or "(defaults)"
-        groups[key].append(_flat(json.loads(eval_path.read_text())))
+        groups[key].append(_read_eval(eval_path))
     summary = {}
     for key, runs in groups.items():
         stats = {}
@@ -62,7 +74,7 @@ def main(cfg: DictConfig) -> dict:
     if not cfg.sweep_dir or not sweep_dir.is_dir():
         raise SystemExit(f"sweep_dir={cfg.sweep_dir!r} is not a directory: pass the multirun sweep directory.")
     summary = summarise(sweep_dir, tuple(cfg.group_out))
-    (sweep_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(sweep_dir / "summary.json", json.dumps(summary, indent=2))
     print(format_summary(summary))
     return summary
 

@@ -140,3 +140,19 @@ def test_json_that_is_not_json_names_the_file(tmp_path):
     path.write_text('{"rows": [1, 2')
     with pytest.raises(FileFormatError, match="curves.json is not the curves file: it is not valid JSON"):
         read_json(path, "the curves file")
+
+
+def test_aggregate_names_a_damaged_eval_json(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("aggregate_recipe", REPO / "recipes" / "aggregate.py")
+    aggregate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(aggregate)
+    bad = tmp_path / "run0" / "eval.json"
+    bad.parent.mkdir()
+    bad.write_text("{not json")
+    with pytest.raises(FileFormatError, match="eval.json is not an eval.json .*not valid JSON"):
+        aggregate.summarise(tmp_path)
+    bad.write_text('{"expected_return": 1.0}')
+    with pytest.raises(FileFormatError, match=r"eval.json is not an eval.json .* it lacks 'expected_cost'"):
+        aggregate.summarise(tmp_path)
