@@ -25,7 +25,7 @@ from torchrl_safe.io import FileFormatError, atomic_torch_save, require_mapping,
 
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_FORMAT = "torchrl_safe.checkpoint/2"
-EXPECTED = "a torchrl-safe checkpoint (the checkpoint.pt a training run writes)"
+EXPECTED = "a torchrl-safe checkpoint (the checkpoint.pt a training run of this version writes)"
 # Tests only: SIGKILL this process once a trainer has finished the batch/epoch reaching these frames.
 KILL_ENV = "TORCHRL_SAFE_TEST_SIGKILL_AT_FRAMES"
 
