@@ -32,8 +32,10 @@ def _read_eval(path: Path) -> dict:
     metrics = read_json(path, expected)
     try:
         return _flat(metrics)
-    except (KeyError, TypeError, AttributeError) as err:
+    except KeyError as err:
         raise FileFormatError(f"{path} is not {expected}: it lacks {err}.") from None
+    except (TypeError, AttributeError) as err:
+        raise FileFormatError(f"{path} is not {expected}: its metrics are malformed ({err}).") from None
 
 
 def summarise(sweep_dir: Path, group_out=("seed",)) -> dict:
