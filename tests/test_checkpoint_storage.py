@@ -171,3 +171,12 @@ def test_eval_json_is_replaced_by_rename(tmp_path, monkeypatch):
     monkeypatch.undo()
     evaluate_policy(env, actor, 2, 25.0, run_dir=tmp_path)
     assert "expected_cost" in json.loads((tmp_path / "eval.json").read_text())
+
+
+def test_resuming_with_another_env_size_is_refused_cleanly(tmp_path):
+    from torchrl_safe.io import FileFormatError
+
+    _trainer(tmp_path, 40, env_factory=lambda seed: SpyEnv(batch_size=(1,), seed=seed))[0].train()
+    trainer = _trainer(tmp_path, 80, env_factory=lambda seed: SpyEnv(batch_size=(2,), seed=seed), resume_frames=40)[0]
+    with pytest.raises(FileFormatError, match="does not fit the env built from the current settings"):
+        trainer.train(resume=True)

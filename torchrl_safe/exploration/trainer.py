@@ -27,7 +27,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe.envs.state import env_state, set_env_state
 from torchrl_safe.objectives.cem import CEMLoss, KNNTrustRegion, mean_episode_cost
-from torchrl_safe.training.checkpoint import maybe_kill_for_test
+from torchrl_safe.training.checkpoint import CheckpointError, maybe_kill_for_test
 
 
 @dataclass
@@ -133,7 +133,11 @@ class CEMTrainer:
         if self.value_optimizer is not None:
             self.value_optimizer.load_state_dict(state["value_optimizer"])
         if state.get("env") is not None:
-            set_env_state(self.env, state["env"])
+            try:
+                set_env_state(self.env, state["env"])
+            except (ValueError, KeyError, RuntimeError) as err:
+                raise CheckpointError(f"the checkpoint's env state does not fit the env built from the current "
+                                      f"settings ({err}); resume with the settings of the run that wrote it.") from None
             return
         warnings.warn(f"{type(self.env).__name__}: the checkpoint holds no env state, so the resumed run "
                       "continues from a re-seeded env and will differ from an uninterrupted run.", stacklevel=2)

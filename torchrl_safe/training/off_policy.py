@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from torchrl_safe.conventions import EPISODE_COST_KEY
 from torchrl_safe.envs.state import env_state, set_env_state, supports_state
-from torchrl_safe.training.checkpoint import Checkpointer, maybe_kill_for_test, set_rng_state
+from torchrl_safe.training.checkpoint import Checkpointer, CheckpointError, maybe_kill_for_test, set_rng_state
 from torchrl_safe.training.run_log import RunLogger
 
 
@@ -231,8 +231,14 @@ class OffPolicyTrainer:
         if exact:  # the same collector as the interrupted run, continued from its last batch boundary
             collector = Collector(env, self.policy, frames_per_batch=s.frames_per_batch, total_frames=s.total_frames,
                                   init_random_frames=s.init_random_frames)
-            set_env_state(env, saved["env"])
-            self._restore_collector(collector, saved["collector"])
+            try:
+                set_env_state(env, saved["env"])
+                self._restore_collector(collector, saved["collector"])
+            except (ValueError, KeyError, RuntimeError) as err:
+                collector.shutdown()
+                raise CheckpointError(
+                    f"{self.checkpointer.path}: its env/collector state does not fit the env built from the current "
+                    f"settings ({err}); resume with the settings of the run that wrote it.") from None
             set_rng_state(saved["rng"])  # building the collector drew random numbers
         else:
             collector = Collector(
