@@ -64,9 +64,10 @@ def test_crafted_checkpoint_is_refused_on_resume(tmp_path):
     out = _recipe("wcsac.py", *TINY, "resume=true", f"hydra.run.dir={tmp_path / 'run'}")
     assert out.returncode != 0 and "Refused" in out.stderr and str(ckpt) in out.stderr, out.stderr[-2000:]
     assert not marker.exists()
+    cem_ckpt = _crafted(tmp_path / "cem_run" / "checkpoint.pt", marker, like_policy=False)  # its own run dir
     out = _recipe("cem.py", "env=basicnav", "epochs=2", "num_trajectories=2", "horizon=20", "algo.k=3",
-                  "resume=true", f"hydra.run.dir={tmp_path / 'run'}")
-    assert out.returncode != 0 and "Refused" in out.stderr and str(ckpt) in out.stderr, out.stderr[-2000:]
+                  "resume=true", f"hydra.run.dir={tmp_path / 'cem_run'}")
+    assert out.returncode != 0 and "Refused" in out.stderr and str(cem_ckpt) in out.stderr, out.stderr[-2000:]
     assert not marker.exists()
     with pytest.raises(FileFormatError, match="checkpoint"):
         Checkpointer(tmp_path / "run").load()
