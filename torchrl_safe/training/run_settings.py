@@ -21,13 +21,13 @@ with a warning and the file is written then.
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import Iterable
 
 from omegaconf import OmegaConf
 
+from torchrl_safe.io import atomic_write_text
 from torchrl_safe.training.config import ConfigError
 
 SETTINGS_NAME = "settings.json"
@@ -92,21 +92,7 @@ def changed_settings(old: dict, new: dict, allowed: Iterable[str]) -> tuple[dict
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(payload, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(payload, indent=1))
 
 
 def _hydra_dir() -> Path | None:
@@ -148,7 +134,7 @@ def restore_hydra_files(run_dir=None, hydra_dir=None) -> bool:
     except ValueError:
         return False
     for name, text in texts.items():
-        _write_text(hydra_dir / name, text)
+        atomic_write_text(hydra_dir / name, text)
     return bool(texts)
 
 
