@@ -119,3 +119,26 @@ def test_a_launch_refused_by_validation_leaves_the_run_dir_as_it_was(finished_ru
     out = proc.stdout + proc.stderr
     assert proc.returncode == 1 and message in out, out[-3000:]
     assert _snapshot(finished_run) == before
+
+
+def test_resume_refuses_a_checkpoint_left_by_the_run_before_a_fresh_start(tmp_path):
+    """A fresh start replaces the run in its directory; if it is killed before its first checkpoint, the
+    checkpoint on disk is the earlier run's (other settings, or the same settings but another history), and
+    ``resume=true`` must not continue it as if it were this run's."""
+    from omegaconf import OmegaConf
+
+    ckpt = tmp_path / "checkpoint.pt"
+
+    def cfg(**kw):
+        return OmegaConf.create({"alpha": 0.1, "seed": 0, "total_frames": 100, "resume": False, **kw})
+
+    check_run_settings(cfg(alpha=0.5), "wcsac", tmp_path, checkpoints=[ckpt])
+    ckpt.write_bytes(b"the first run's checkpoint")
+    # a fresh start (other alpha) into the same directory, killed before it writes a checkpoint
+    check_run_settings(cfg(), "wcsac", tmp_path, checkpoints=[ckpt], log=lambda *_: None)
+    with pytest.raises(ResumeError, match="before the fresh start"):
+        check_run_settings(cfg(resume=True), "wcsac", tmp_path, checkpoints=[ckpt], log=lambda *_: None)
+    # once the fresh run has written its own checkpoint, its resume is accepted
+    ckpt.unlink()
+    ckpt.write_bytes(b"the fresh run's checkpoint")
+    assert check_run_settings(cfg(resume=True), "wcsac", tmp_path, checkpoints=[ckpt], log=lambda *_: None) == {}

@@ -5,6 +5,9 @@ At a fresh start, :func:`check_run_settings` writes ``settings.json`` in the run
 ``.hydra/*.yaml`` files. A launch with ``resume=true``
 
 * is refused if the run has no checkpoint (for SaGui: neither ``guide/`` nor ``student/``);
+* is refused if a checkpoint is still the file that was there at the fresh start (recorded in
+  ``settings.json``): it belongs to the run the fresh start replaced, not to this one (a fresh
+  start killed before its first checkpoint);
 * is refused if a setting outside the recipe's allow-list (:func:`allowed_changes`: lengths,
   logging, threads, checkpoint frequency, the final evaluation) differs, naming each changed
   key with both values. Hydra rewrites ``.hydra/config.yaml`` (and ``overrides.yaml``,
@@ -138,6 +141,12 @@ def restore_hydra_files(run_dir=None, hydra_dir=None) -> bool:
     return bool(texts)
 
 
+def _identity(path: Path) -> list:
+    """What tells one checkpoint file from the next: every save is a new file renamed over the old one."""
+    st = path.stat()
+    return [st.st_ino, st.st_mtime_ns, st.st_size]
+
+
 def _fmt(value) -> str:
     return value if value == "(absent)" else json.dumps(value)
 
@@ -165,13 +174,16 @@ def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (
     settings = flat_settings(cfg)
     texts = _hydra_texts(hydra_dir)
     now = time.strftime("%Y-%m-%dT%H:%M:%S")
+    checkpoints = [Path(c) for c in checkpoints]
     if not bool(settings.get("resume", False)):
         run_dir.mkdir(parents=True, exist_ok=True)
+        # Checkpoints already here are the replaced run's: recorded, so a resume before this run has
+        # written its own does not continue them (see _stale_checkpoints).
+        stale = {str(c): _identity(c) for c in checkpoints if c.exists()}
         _write_json(path, {"recipe": recipe, "settings": settings, "hydra_files": texts,
-                           "history": [{"started": now}]})
+                           "history": [{"started": now}], "stale_checkpoints": stale})
         return None
 
-    checkpoints = [Path(c) for c in checkpoints]
     if not any(c.exists() for c in checkpoints):
         where = " or ".join(str(c) for c in checkpoints) or str(run_dir)
         raise ResumeError(f"resume=true but there is no checkpoint at {where}; run once without resume first "
@@ -187,6 +199,14 @@ def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (
     except (ValueError, KeyError, TypeError) as err:
         raise ResumeError(f"resume=true but {path} is not a settings file ({err}); it records the run's settings "
                           "at its first start.") from None
+    stale = [c for c in checkpoints if c.exists() and stored.get("stale_checkpoints", {}).get(str(c)) == _identity(c)]
+    if stale:
+        restore_hydra_files(run_dir, hydra_dir)
+        raise ResumeError(
+            f"resume=true but {', '.join(map(str, stale))} was written by the run this directory held before the "
+            f"fresh start recorded in {path}, which wrote no checkpoint of its own: it is not this run's. Start "
+            "again with resume=false."
+        )
     refused, accepted = changed_settings(old, settings, allowed_changes(recipe, old))
     accepted.pop("resume", None)
     if refused:
