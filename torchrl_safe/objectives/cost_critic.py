@@ -55,15 +55,6 @@ REDUCTIONS = ("mean", "sum", "none")
 _ADAPTER = "torchrl_safe.transforms.SafetyGymnasiumCostAdapter"
 
 
-def weighted_mean(per_sample: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
-    """Mean of per-sample losses ``[*B, ...]``, each scaled by ``weight`` ``[*B, 1]`` if given."""
-    if weight is None:
-        return per_sample.mean()
-    while weight.ndim < per_sample.ndim:
-        weight = weight.unsqueeze(-1)
-    return (per_sample * weight).mean()
-
-
 def check_reduction(reduction: str | None) -> str:
     reduction = "mean" if reduction is None else reduction
     if reduction not in REDUCTIONS:
