@@ -302,3 +302,33 @@ def test_sac_lag_loss_is_wcsac_with_the_expected_critic_on_nd_batches():
 def test_reduction_none_keeps_the_batch_shape():
     out = run(make_loss("iqn", reduction="none"), make_data().reshape(3, 4))
     assert out.batch_size == (3, 4) and out["loss_cost"].shape == (3, 4)
+
+
+class _CatNet(nn.Module):
+    """A user's own cost network (not a library-structured MLP): its width cannot be read by the loss."""
+
+    def __init__(self, out):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(OBS + ACT, 8), nn.ReLU(), nn.Linear(8, out))
+
+    def forward(self, observation, action):
+        return self.net(torch.cat([observation, action], -1))
+
+
+def test_a_float_cost_limit_with_a_network_of_unknown_width_says_to_give_m_entries():
+    """A float limit means "the same for each constraint" only where the critic's M is known at
+    construction; for a user's network it is one constraint, and the error must say so (not "or a float")."""
+    base = make_loss("expected", M=2)
+    cnet = TensorDictModule(_CatNet(2), in_keys=["observation", "action"], out_keys=["cost_value"])
+    critic = ExpectedCostLoss(cnet)
+    assert critic.num_constraints is None
+    loss = WCSACLoss(base.actor_network, ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[8]),
+                                                       in_keys=["observation", "action"]), critic, cost_limit=0.3)
+    with pytest.raises(ValueError, match=r"predicts 2 constraint\(s\).*cost_limit=\[0\.3, 0\.3\]") as err:
+        loss(make_data(M=2))
+    assert "or a float" not in str(err.value)
+    # with the 2 entries it asks for, the same loss trains
+    loss = WCSACLoss(base.actor_network, ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[8]),
+                                                       in_keys=["observation", "action"]), critic,
+                     cost_limit=[0.3, 0.3])
+    assert loss.safety_weight.shape == (2,) and torch.isfinite(loss(make_data(M=2))["loss_safety"])

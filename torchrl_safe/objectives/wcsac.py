@@ -112,7 +112,8 @@ class WCSACLoss(LossModule):
             (action, cost, terminated, done, sample_weight, priority_weight) follow this loss's
             ``set_keys``.
         cost_limit: the per-step discounted limit :math:`\bar d`: a float (the same limit for each of
-            the critic's ``M`` constraints, one :math:`\omega` each) or ``M`` entries.
+            the critic's ``M`` constraints, one :math:`\omega` each, where ``M`` is read from a
+            library-structured network; with another network a float is one constraint) or ``M`` entries.
         alpha: the risk level in (0, 1]; 1 is risk-neutral.
         gamma: discount factor of the reward critics.
         num_qvalue_nets: number of reward critics (2).
@@ -572,9 +573,18 @@ class WCSACLoss(LossModule):
         critic_td.set("next", next_td)
         cost_losses, cost_stats, risk_buffer, risk_pi = critic.terms_and_risks(critic_td, action, self.alpha)
         if risk_buffer.shape[-1] != self.cost_limit.numel():
+            m = risk_buffer.shape[-1]
+            if critic.num_constraints is None and self.cost_limit.numel() == 1:
+                # a float was expanded to the critic's M where its network tells M; this one does not
+                d = f"{float(self.cost_limit[0]):g}"
+                raise ValueError(
+                    f"{owner}: the cost critic predicts {m} constraint(s), but its network's width cannot be read "
+                    f"when the loss is built, so the float cost_limit gave one limit and one safety weight; give "
+                    f"one per constraint, e.g. cost_limit=[{', '.join([d] * m)}]."
+                )
             raise ValueError(
-                f"{owner}: the cost critic predicts {risk_buffer.shape[-1]} constraint(s) but cost_limit has "
-                f"{self.cost_limit.numel()} entries; give one limit per constraint (or a float)."
+                f"{owner}: the cost critic predicts {m} constraint(s) but cost_limit has "
+                f"{self.cost_limit.numel()} entries; give one limit per constraint."
             )
         q_pi = self._q_values(td, self.qvalue_network_params, action=action, detach=True).min(0).values
         with torch.no_grad():
