@@ -111,9 +111,13 @@ def test_a_plain_torchrl_actor_and_critic_take_the_fast_path_with_the_same_resul
         assert torch.allclose(fast_out[key], slow_out[key], rtol=1e-5, atol=1e-5), key
     sum(fast_out[k] for k in LOSSES).backward()
     sum(slow_out[k] for k in LOSSES).backward()
+    compared = 0
     for (name, p), p2 in zip(loss.named_parameters(), slow.parameters()):
+        assert (p.grad is None) == (p2.grad is None), name
         if p.grad is not None:
             assert torch.allclose(p.grad, p2.grad, rtol=1e-4, atol=1e-5), name
+            compared += 1
+    assert compared >= 4  # actor, reward critics, cost critic, the two weights: not vacuous
 
 
 def test_fast_paths_are_chosen_from_the_exact_module():
