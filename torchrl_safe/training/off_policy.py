@@ -222,7 +222,7 @@ class OffPolicyTrainer:
         s = self.schedule
         if resume:
             self.load_checkpoint()
-            self.good_checkpoint = getattr(self.checkpointer, "path", None)
+            self.good_checkpoint = self.checkpointer.path
         remaining = s.total_frames - self.frames
         if remaining <= 0:
             return self
