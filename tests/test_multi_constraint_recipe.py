@@ -34,7 +34,7 @@ def test_wcsac_recipe_trains_and_evaluates_two_constraints(tmp_path, critic):
     assert metrics["cost_limit"] == [25.0, 25.0]
     assert torch.load(run / "episodes.pt")["costs"].shape == (6, 2)
 
-    state = torch.load(run / "checkpoint.pt", weights_only=False)["loss"]
+    state = torch.load(run / "checkpoint.pt", weights_only=True)["loss"]
     assert state["raw_safety_weight"].shape == (2,) and state["cost_limit"].shape == (2,)
     with open(run / "progress.csv") as f:
         rows = list(csv.DictReader(f))

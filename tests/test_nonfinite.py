@@ -39,7 +39,7 @@ def test_wcsac_stops_at_the_first_nan_update_and_writes_no_eval(tmp_path):
     assert f"last good checkpoint is {tmp_path / 'checkpoint.pt'}" in out
     assert not (tmp_path / "eval.json").exists() and not (tmp_path / "policy.pt").exists()
     # the checkpoint left behind is the good one from frame 200, before the NaN reached an update
-    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["frames"] == 200
     assert all(torch.isfinite(v).all() for v in state["loss"].values() if v.is_floating_point())
 
