@@ -112,3 +112,26 @@ def test_a_stale_checkpoint_is_not_named_as_the_last_good_one(tmp_path):
     assert proc.returncode == 1, out[-3000:]
     assert re.search(r"Training stopped at frame 100, update \d+: non-finite loss .*No checkpoint was written", out)
     assert (tmp_path / "checkpoint.pt").read_bytes() == b"from an older run"
+
+
+def test_a_target_entropy_still_to_be_resolved_is_not_a_nonfinite_weight():
+    """``target_entropy="auto"`` with an actor without a spec is NaN until the first forward (the sentinel the
+    loss documents); a checkpoint before the first update must not stop training for it, while a NaN that
+    training puts into a parameter still does."""
+    from tests.test_loss_contract import make_data
+    from tests.test_loss_contract_api import functional_actor_free, make_critic
+    from torchrl.modules import MLP, ValueOperator
+
+    from torchrl_safe.objectives import WCSACLoss
+
+    q = ValueOperator(MLP(in_features=6, out_features=1, num_cells=[8]), in_keys=["observation", "action"])
+    loss = WCSACLoss(functional_actor_free(), q, make_critic("expected"), cost_limit=0.3)
+    assert loss.target_entropy.isnan()
+    guard = FiniteGuard(loss)
+    guard.check_weights(0, 0)  # before any update: the checkpoint's weights are fine
+    loss(make_data())
+    guard.check_weights(10, 1)
+    with torch.no_grad():
+        next(loss.parameters()).fill_(float("nan"))
+    with pytest.raises(NonFiniteError, match="non-finite weight"):
+        guard.check_weights(20, 2)

@@ -8,7 +8,8 @@ deterministic garbage, its costs are often 0). :class:`FiniteGuard` checks
   exists; a NaN or inf in any term reaches the sum) and the gradients (one
   ``torch._foreach_norm`` over all of them, summed, then one ``isfinite``);
 * before every checkpoint and at the end of training: every parameter and floating buffer of
-  the trained module (so the last checkpoint is always a good one);
+  the trained module (so the last checkpoint is always a good one), except buffers that were
+  already non-finite when the guard was built (sentinels such as an unresolved ``target_entropy``);
 
 and on failure finds the culprit (the loss terms, or the named parameters) and raises
 :class:`NonFiniteError` naming the frame and update step, the culprit and the last good
@@ -63,6 +64,10 @@ class FiniteGuard:
         self.last_checkpoint = last_checkpoint or (lambda: None)
         self.check_grads = check_grads
         self._params = [p for p in module.parameters() if p.requires_grad]
+        # Buffers that are already NaN/inf before any training are sentinels, not blow-ups (e.g. the
+        # losses' target_entropy="auto" before the first action is seen); training never writes them.
+        self._sentinels = {n for n, b in module.named_buffers()
+                           if b.is_floating_point() and not bool(torch.isfinite(b).all())}
 
     # -- messages ----------------------------------------------------------------------
     def _where(self, frames: int | None, step: int | None, label: str) -> str:
@@ -109,7 +114,8 @@ class FiniteGuard:
         self.fail(f"non-finite gradient of {_list(names)}", frames, step)
 
     def check_weights(self, frames: int | None = None, step: int | None = None, label: str = "update") -> None:
-        bad = [n for n, t in _tensors(self.module) if not bool(torch.isfinite(t.detach()).all())]
+        bad = [n for n, t in _tensors(self.module)
+               if n not in self._sentinels and not bool(torch.isfinite(t.detach()).all())]
         if bad:
             self.fail(f"non-finite weight {_list(bad)}", frames, step, label)
 
