@@ -11,7 +11,6 @@ from torchrl.modules import IndependentNormal, MLP, ProbabilisticActor, ValueOpe
 
 from torchrl_safe.objectives.cpo import CPOLoss, CPOUpdater, conjugate_gradient, cpo_step
 
-torch.set_default_dtype(torch.float64)  # restored in the fixture below
 
 
 @pytest.fixture(autouse=True)

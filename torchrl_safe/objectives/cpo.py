@@ -47,7 +47,7 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.value import GAE
 
 from torchrl_safe.conventions import COST_KEY
-from torchrl_safe.objectives.ppo_lag import EPS, gaussian_kl, normal_params, normalize_advantages
+from torchrl_safe.objectives.ppo_lag import EPS, gaussian_kl, normal_params, normalize_advantages, run_cost_gae
 
 
 def conjugate_gradient(hvp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, iters: int = 10,
@@ -184,7 +184,7 @@ class CPOLoss(LossModule):
         c = td.get(("next", self.keys["cost"]))
         if c.shape == td.shape:
             td.set(("next", self.keys["cost"]), c.unsqueeze(-1).float())
-        cost(td)
+        run_cost_gae(cost, td, self.keys["cost_advantage"], self.keys["cost_value_target"])
         if normalize:
             normalize_advantages(td, self.keys["advantage"], self.keys["cost_advantage"])
         return td
