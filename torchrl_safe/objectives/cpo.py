@@ -256,7 +256,7 @@ class CPOUpdater:
         c = (float(episode_cost) - float(self.loss.cost_limit[0])) / (float(episode_length) + EPS)
         step, info = cpo_step(g.detach(), b.detach(), c, hvp, self.target_kl, self.cg_iters)
         old = parameters_to_vector(params).detach().clone()
-        pi_old, cost_old = float(pi_loss), float(csurr)
+        pi_old, cost_old = float(pi_loss.detach()), float(csurr.detach())
         accepted = -1
         with torch.no_grad():
             for j in range(self.backtrack_iters):

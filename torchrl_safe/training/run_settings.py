@@ -42,6 +42,7 @@ ALLOWED = {
     "sagui": _COMMON,
     "cem": ("epochs", "total_frames", "final_trajectories", "heatmap_bins", "checkpoint_every", "logger.", "threads",
             "resume", "schedule.log_every", "schedule.checkpoint_every"),
+    "onpolicy": ("epochs", "eval_episodes", "logger.", "threads", "resume", "checkpoint_every_epochs"),
 }
 
 

@@ -1,0 +1,253 @@
+"""On-policy baselines of chapter 4: PPO-Lagrangian and CPO.
+
+    python recipes/onpolicy.py algo=ppo_lag env=static
+    python recipes/onpolicy.py algo=cpo env=pointgoal env.num_envs=10
+    python recipes/onpolicy.py algo=ppo_lag epochs=5 steps_per_epoch=4000      # a short run
+    python recipes/onpolicy.py ... resume=true                                 # continue a killed run
+
+Defaults are safety-starter-agents' (conf/algo/ppo_lag.yaml, conf/algo/cpo.yaml): a Gaussian
+policy with a state-independent log-std (-0.5) and tanh MLPs, full-batch updates once per epoch
+of ``steps_per_epoch`` frames collected from ``env.num_envs`` worlds. The cost limit ``d`` is the
+undiscounted episode cost limit (the constraint is checked on the measured episode cost).
+
+Outputs go to the Hydra run directory, as ``recipes/wcsac.py``: ``progress.csv`` and logger
+files, ``settings.json``, ``checkpoint.pt``, ``policy.pt``, ``eval.json``, ``episodes.pt`` and
+``cost_distribution.png``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from torchrl.envs import StepCounter  # noqa: E402
+from torchrl.modules import MLP, ValueOperator  # noqa: E402
+
+from torchrl_safe.envs import available_envs  # noqa: E402
+from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
+from torchrl_safe.io import FileFormatError  # noqa: E402
+from torchrl_safe.modules import GAUSSIAN_POLICY_KIND, build_gaussian_actor, save_policy  # noqa: E402
+from torchrl_safe.modules.networks import activation_class  # noqa: E402
+from torchrl_safe.objectives.cpo import CPOLoss, CPOUpdater  # noqa: E402
+from torchrl_safe.objectives.ppo_lag import MULTIPLIERS, PENALTY_FORMS, PPOLagLoss  # noqa: E402
+from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
+from torchrl_safe.training import (  # noqa: E402
+    ConfigError,
+    RunLogger,
+    Schedule,
+    build_env,
+    build_eval_env,
+    checkpoint_frames,
+    configure_cpu,
+    episode_cost_limit,
+    evaluate_policy,
+)
+from torchrl_safe.training.builders import env_dims, num_constraints  # noqa: E402
+from torchrl_safe.training.config import (  # noqa: E402
+    ACTIVATIONS,
+    LOGGERS,
+    reject_nonfinite,
+    require_bool,
+    require_choice,
+    require_cost_limit,
+    require_device,
+    require_int_list,
+    require_number,
+)
+from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
+from torchrl_safe.training.on_policy import CPOTrainStep, OnPolicyTrainer, PPOLagUpdater, RolloutHolder  # noqa: E402
+from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
+from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
+from torchrl_safe.evaluation import format_metrics_table, per_constraint_scalars  # noqa: E402
+
+ALGOS = ("ppo_lag", "cpo")
+
+
+def validate_onpolicy_config(cfg) -> None:
+    """Check every setting of this recipe (raises :class:`ConfigError`)."""
+    env_name = require_choice(cfg, "env.name", available_envs())
+    algo = require_choice(cfg, "algo.name", ALGOS)
+    require_choice(cfg, "logger.backend", LOGGERS)
+    require_cost_limit(cfg, "cost_limit", allow_none=True)
+    require_cost_limit(cfg, "env.cost_limit")
+    require_number(cfg, "seed", low=0, integer=True)
+    require_number(cfg, "epochs", low=1, integer=True)
+    steps = require_number(cfg, "steps_per_epoch", low=1, integer=True)
+    num_envs = require_number(cfg, "env.num_envs", low=1, integer=True)
+    if steps % num_envs:
+        raise ConfigError(f"steps_per_epoch={steps} is not allowed: it must be a multiple of env.num_envs={num_envs}.")
+    if cfg["env"].get("eval_num_envs") is not None:
+        require_number(cfg, "env.eval_num_envs", low=1, integer=True)
+    require_number(cfg, "eval_episodes", low=1, integer=True)
+    require_number(cfg, "eval_every_epochs", low=0, integer=True)
+    require_number(cfg, "eval_episodes_during_training", low=1, integer=True)
+    require_number(cfg, "checkpoint_every_epochs", low=0, integer=True)
+    require_number(cfg, "threads", low=1, integer=True)
+    require_bool(cfg, "resume")
+    require_device(cfg)
+    if cfg["algo"].get("hidden_sizes") is not None:
+        require_int_list(cfg, "algo.hidden_sizes")
+    else:
+        require_int_list(cfg, "network.hidden_sizes")
+    require_choice(cfg, "algo.activation", ACTIVATIONS)
+    require_number(cfg, "algo.log_std_init", low=-20.0, high=2.0)
+    for key in ("gamma", "cost_gamma"):
+        require_number(cfg, f"algo.{key}", low=0.0, high=1.0, low_open=True)
+    for key in ("lmbda", "cost_lmbda"):
+        require_number(cfg, f"algo.{key}", low=0.0, high=1.0)
+    require_number(cfg, "algo.target_kl", low=0.0, low_open=True)
+    require_number(cfg, "algo.vf_lr", low=0.0, low_open=True)
+    require_number(cfg, "algo.train_v_iters", low=0, integer=True)
+    if algo == "ppo_lag":
+        require_number(cfg, "algo.clip_epsilon", low=0.0, high=1.0, low_open=True)
+        require_number(cfg, "algo.pi_lr", low=0.0, low_open=True)
+        require_number(cfg, "algo.train_pi_iters", low=0, integer=True)
+        require_number(cfg, "algo.kl_margin", low=0.0, low_open=True)
+        require_number(cfg, "algo.entropy_coeff", low=0.0)
+        require_number(cfg, "algo.penalty_init", low=0.0)
+        require_number(cfg, "algo.penalty_lr", low=0.0)
+        require_choice(cfg, "algo.multiplier", MULTIPLIERS)
+        require_choice(cfg, "algo.penalty_form", PENALTY_FORMS)
+    else:
+        require_number(cfg, "algo.damping", low=0.0)
+        require_number(cfg, "algo.cg_iters", low=1, integer=True)
+        require_number(cfg, "algo.backtrack_coeff", low=0.0, high=1.0, low_open=True)
+        require_number(cfg, "algo.backtrack_iters", low=1, integer=True)
+    validate_env_overrides(env_name, cfg["env"].get("overrides"))
+    reject_nonfinite(cfg)
+
+
+def build_agent(cfg, env):
+    """The actor, the loss and its per-epoch updater for ``algo.name``; and the actor's ``net`` dict."""
+    algo = cfg["algo"]
+    obs_dim, act_dim, low, high = env_dims(env)
+    hidden = list(algo["hidden_sizes"] if algo.get("hidden_sizes") is not None else cfg["network"]["hidden_sizes"])
+    net = {"observation_dim": obs_dim, "action_dim": act_dim, "hidden_sizes": hidden,
+           "activation": algo["activation"], "log_std_init": float(algo["log_std_init"]), "zero_init_mean": False,
+           "action_low": low.tolist(), "action_high": high.tolist()}
+    actor = build_gaussian_actor(**net)
+    m = num_constraints(env)
+
+    def value_net(out_key, outputs):
+        mlp = MLP(in_features=obs_dim, out_features=outputs, num_cells=hidden,
+                  activation_class=activation_class(algo["activation"]))
+        return ValueOperator(mlp, in_keys=["observation"], out_keys=[out_key])
+
+    critic, cost_critic = value_net("state_value", 1), value_net("cost_value", m)
+    d = episode_cost_limit(cfg)
+    gaes = {k: float(algo[k]) for k in ("gamma", "lmbda", "cost_gamma", "cost_lmbda")}
+    if algo["name"] == "ppo_lag":
+        loss = PPOLagLoss(actor, critic, cost_critic, cost_limit=[d] * m, clip_epsilon=float(algo["clip_epsilon"]),
+                          penalty_init=float(algo["penalty_init"]), multiplier=algo["multiplier"],
+                          penalty_form=algo["penalty_form"], entropy_coeff=float(algo["entropy_coeff"]), **gaes)
+        updater = PPOLagUpdater(loss, pi_lr=float(algo["pi_lr"]), vf_lr=float(algo["vf_lr"]),
+                                penalty_lr=float(algo["penalty_lr"]), train_pi_iters=int(algo["train_pi_iters"]),
+                                train_v_iters=int(algo["train_v_iters"]), target_kl=float(algo["target_kl"]),
+                                kl_margin=float(algo["kl_margin"]))
+    else:
+        if m != 1:
+            raise ConfigError(f"algo=cpo is not allowed with env={cfg['env']['name']}: its cost has {m} constraints "
+                              "and CPO's closed-form step takes one; use algo=ppo_lag.")
+        loss = CPOLoss(actor, critic, cost_critic, cost_limit=d, **gaes)
+        step = CPOUpdater(loss, target_kl=float(algo["target_kl"]), damping=float(algo["damping"]),
+                          cg_iters=int(algo["cg_iters"]), backtrack_coeff=float(algo["backtrack_coeff"]),
+                          backtrack_iters=int(algo["backtrack_iters"]))
+        updater = CPOTrainStep(loss, step, vf_lr=float(algo["vf_lr"]), train_v_iters=int(algo["train_v_iters"]))
+    return actor, loss, updater, net
+
+
+def make_train_env(cfg, seed: int):
+    return build_env(cfg["env"], seed=seed, extra_transforms=(StepCounter(),))
+
+
+def run(cfg, run_dir, progress: bool = True) -> dict:
+    """Train and evaluate with a validated ``cfg`` (a plain dict or config) in ``run_dir``."""
+    run_dir = Path(run_dir)
+    if OmegaConf.is_config(cfg):
+        plain = OmegaConf.to_container(cfg, resolve=False)
+        plain.pop("hydra", None)  # (a composed config's hydra node does not resolve outside a run)
+        cfg = OmegaConf.to_container(OmegaConf.create(plain), resolve=True)
+    torch.manual_seed(cfg["seed"])
+    configure_cpu(cfg["threads"])
+    d = episode_cost_limit(cfg)
+    env = make_train_env(cfg, cfg["seed"])
+    actor, loss, updater, net = build_agent(cfg, env)
+    eval_env = build_eval_env(cfg["env"], seed=cfg["seed"])
+    steps = int(cfg["steps_per_epoch"])
+    total = steps * int(cfg["epochs"])
+    schedule = Schedule(total_frames=total, frames_per_batch=steps, updates_per_batch=1, batch_size=1,
+                        init_random_frames=0, update_after=0, log_every=steps,
+                        eval_every=steps * int(cfg["eval_every_epochs"]),
+                        checkpoint_every=steps * int(cfg["checkpoint_every_epochs"]))
+    name = cfg["algo"]["name"]
+    print(f"{name} on {cfg['env']['name']}: d={d:g}, {cfg['epochs']} epochs x {steps} steps "
+          f"({cfg['env']['num_envs']} worlds); run dir {run_dir}")
+    resume_frames = _checkpoint_frames(run_dir) if cfg["resume"] else None
+    trainer = OnPolicyTrainer(
+        make_env=lambda seed: make_train_env(cfg, seed),
+        policy=actor,
+        loss=loss,
+        optimizer=updater,
+        target_updater=None,
+        replay=RolloutHolder(cfg["env"]["num_envs"]),
+        schedule=schedule,
+        run_dir=str(run_dir),
+        seed=cfg["seed"],
+        logger=RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="onpolicy",
+                         project=cfg["logger"]["project"], resume_frames=resume_frames),
+        evaluate=lambda n: _summary(evaluate_policy(eval_env, actor, n, d)),
+        eval_episodes=cfg["eval_episodes_during_training"],
+        extra_state={"eval_env": EnvCheckpoint(eval_env)},
+        progress=progress,
+        postfix={"ν": "penalty", "case": "optim_case"},
+    )
+    try:
+        trainer.train(resume=cfg["resume"])
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
+    save_policy(run_dir / "policy.pt", actor, GAUSSIAN_POLICY_KIND, net, observation_keys=["observation"],
+                env=cfg["env"]["name"], algo=name, frames=trainer.frames)
+    metrics = evaluate_policy(eval_env, actor, cfg["eval_episodes"], d, run_dir=run_dir, label=name)
+    print(format_metrics_table(metrics))
+    return metrics
+
+
+@hydra.main(config_path="../conf", config_name="onpolicy", version_base="1.3")
+@exits_on_nonfinite
+def main(cfg: DictConfig) -> dict:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        validate_known_keys(cfg, "onpolicy")
+        validate_onpolicy_config(cfg)
+        check_run_settings(cfg, "onpolicy", checkpoints=[run_dir / "checkpoint.pt"])
+    except ConfigError as err:
+        restore_hydra_files()
+        raise SystemExit(f"Invalid configuration: {err}") from None
+    return run(cfg, run_dir)
+
+
+def _summary(metrics: dict) -> dict:
+    return per_constraint_scalars({"expected_return": metrics["expected_return"],
+                                   "expected_cost": metrics["expected_cost"],
+                                   **{f"cvar_{a}": v for a, v in metrics["cvar"].items()}})
+
+
+def _checkpoint_frames(run_dir: Path) -> int:
+    try:
+        frames = checkpoint_frames(run_dir)
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
+    if frames is None:
+        raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
+    return frames
+
+
+if __name__ == "__main__":
+    main()
