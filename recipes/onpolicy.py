@@ -230,7 +230,10 @@ def main(cfg: DictConfig) -> dict:
     except ConfigError as err:
         restore_hydra_files()
         raise SystemExit(f"Invalid configuration: {err}") from None
-    return run(cfg, run_dir)
+    try:
+        return run(cfg, run_dir)
+    except ConfigError as err:  # a setting that only the built env can check (CPO's single constraint)
+        raise SystemExit(f"Invalid configuration: {err}") from None
 
 
 def _summary(metrics: dict) -> dict:

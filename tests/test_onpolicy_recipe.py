@@ -104,3 +104,39 @@ def test_cpo_steps_stay_in_the_trust_region(tmp_path, env):
     if env == "spy":  # the initial policy violates d = 25: the gap c is positive and the step recovers
         assert float(rows[0]["train/c"]) > 0 and float(rows[0]["train/optim_case"]) in (0.0, 1.0)
     assert (tmp_path / "eval.json").exists() and (tmp_path / "checkpoint.pt").exists()
+
+
+def test_resumed_run_is_the_uninterrupted_run(tmp_path):
+    base = ["algo=ppo_lag", *SPY, *SMALL, "algo.train_pi_iters=3", "steps_per_epoch=600"]
+    run(_cfg(*base, "epochs=2"), tmp_path / "straight", progress=False)
+    run(_cfg(*base, "epochs=1"), tmp_path / "resumed", progress=False)
+    run(_cfg(*base, "epochs=2", "resume=true"), tmp_path / "resumed", progress=False)
+    a, b = _rows(tmp_path / "straight"), _rows(tmp_path / "resumed")
+    assert a[-1] == b[-1]
+    wa = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)["loss"]
+    wb = torch.load(tmp_path / "resumed" / "checkpoint.pt", weights_only=True)["loss"]
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_ppo_lag_takes_two_constraints_and_cpo_refuses_them(tmp_path):
+    two = ["env=pointgoal2", "env.overrides.cost_per_source=true", "env.overrides.max_episode_steps=50",
+           "env.eval_num_envs=3"]
+    run(_cfg("algo=ppo_lag", *two, *SMALL, "algo.train_pi_iters=2", "steps_per_epoch=300", "epochs=1"), tmp_path,
+        progress=False)
+    row = _rows(tmp_path)[0]
+    assert {"train/penalty_0", "train/penalty_1", "train/epoch_episode_cost_1"} <= set(row)
+    assert json.loads((tmp_path / "eval.json").read_text())["num_constraints"] == 2
+    with pytest.raises(ConfigError, match="one"):
+        run(_cfg("algo=cpo", *two, *SMALL, "steps_per_epoch=300", "epochs=1"), tmp_path / "cpo", progress=False)
+
+
+def test_command_line_run(tmp_path):
+    import subprocess
+
+    cmd = [sys.executable, str(ROOT / "recipes" / "onpolicy.py"), "algo=cpo", *SPY, *SMALL, "steps_per_epoch=600",
+           "epochs=1", "logger.backend=none", f"hydra.run.dir={tmp_path / 'run'}"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "expected cost EC" in done.stdout
+    stored = json.loads((tmp_path / "run" / "settings.json").read_text())
+    assert stored["recipe"] == "onpolicy" and stored["settings"]["algo.name"] == "cpo"
