@@ -48,7 +48,8 @@ def test_defaults_are_safety_starter_agents():
     assert (a.clip_epsilon, a.pi_lr, a.train_pi_iters, a.vf_lr, a.train_v_iters) == (0.2, 3e-4, 80, 1e-3, 80)
     assert (a.gamma, a.lmbda, a.target_kl, a.penalty_init, a.penalty_lr) == (0.99, 0.97, 0.01, 1.0, 0.05)
     cfg = _cfg("algo=cpo")
-    assert (cfg.algo.damping, cfg.algo.cg_iters, cfg.algo.backtrack_coeff, cfg.algo.backtrack_iters) == (0.1, 10, 0.8, 10)
+    a = cfg.algo
+    assert (a.damping, a.cg_iters, a.backtrack_coeff, a.backtrack_iters, a.target_kl) == (0.1, 10, 0.8, 10, 0.01)
 
 
 def test_bad_settings_are_refused():
@@ -140,3 +141,18 @@ def test_command_line_run(tmp_path):
     assert "expected cost EC" in done.stdout
     stored = json.loads((tmp_path / "run" / "settings.json").read_text())
     assert stored["recipe"] == "onpolicy" and stored["settings"]["algo.name"] == "cpo"
+
+
+@pytest.mark.parametrize("algo", ["ppo_lag", "cpo"])
+def test_nan_costs_stop_training_before_the_evaluation(tmp_path, monkeypatch, algo):
+    from tests.nan_injection import inject
+    from torchrl_safe.envs.spy import SpyEnv
+    from torchrl_safe.training.guard import NonFiniteError
+
+    monkeypatch.setattr(SpyEnv, "_step", SpyEnv._step)  # restored after the test
+    inject(SpyEnv, after=150)  # batched steps: the second epoch (100 steps of 6 worlds each) turns NaN
+    extra = ["algo.train_pi_iters=2"] if algo == "ppo_lag" else []
+    cfg = _cfg(f"algo={algo}", *SPY, *SMALL, "steps_per_epoch=600", *extra)
+    with pytest.raises(NonFiniteError, match="frame 1200"):
+        run(cfg, tmp_path, progress=False)
+    assert not (tmp_path / "eval.json").exists() and (tmp_path / "checkpoint.pt").exists()
