@@ -14,6 +14,7 @@ seed: 0
 epochs: 100               # Table 3.1's budget (100 x 30 000 steps); run_polopt_agent's default is 50
 steps_per_epoch: 30000    # scripts/experiment.py of safety-starter-agents (run_polopt_agent's default: 4000)
 eval_episodes: 1000       # episodes of the final risk-aware evaluation
+eval_exploration: deterministic  # the policy's mean (as recipes/wcsac.py) | random (sampled actions)
 eval_every_epochs: 0      # periodic evaluations (0: only the final one)
 eval_episodes_during_training: 10
 checkpoint_every_epochs: 1

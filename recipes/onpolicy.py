@@ -86,6 +86,7 @@ def validate_onpolicy_config(cfg) -> None:
     if cfg["env"].get("eval_num_envs") is not None:
         require_number(cfg, "env.eval_num_envs", low=1, integer=True)
     require_number(cfg, "eval_episodes", low=1, integer=True)
+    require_choice(cfg, "eval_exploration", ("deterministic", "random"))
     require_number(cfg, "eval_every_epochs", low=0, integer=True)
     require_number(cfg, "eval_episodes_during_training", low=1, integer=True)
     require_number(cfg, "checkpoint_every_epochs", low=0, integer=True)
@@ -202,7 +203,7 @@ def run(cfg, run_dir, progress: bool = True) -> dict:
         seed=cfg["seed"],
         logger=RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="onpolicy",
                          project=cfg["logger"]["project"], resume_frames=resume_frames),
-        evaluate=lambda n: _summary(evaluate_policy(eval_env, actor, n, d)),
+        evaluate=lambda n: _summary(evaluate_policy(eval_env, actor, n, d, exploration=cfg["eval_exploration"])),
         eval_episodes=cfg["eval_episodes_during_training"],
         extra_state={"eval_env": EnvCheckpoint(eval_env)},
         progress=progress,
@@ -214,7 +215,8 @@ def run(cfg, run_dir, progress: bool = True) -> dict:
         raise SystemExit(f"Refused: {err}") from None
     save_policy(run_dir / "policy.pt", actor, GAUSSIAN_POLICY_KIND, net, observation_keys=["observation"],
                 env=cfg["env"]["name"], algo=name, frames=trainer.frames)
-    metrics = evaluate_policy(eval_env, actor, cfg["eval_episodes"], d, run_dir=run_dir, label=name)
+    metrics = evaluate_policy(eval_env, actor, cfg["eval_episodes"], d, run_dir=run_dir, label=name,
+                              exploration=cfg["eval_exploration"])
     print(format_metrics_table(metrics))
     return metrics
 

@@ -59,6 +59,8 @@ def test_bad_settings_are_refused():
         _cfg("algo=cpo", "algo.target_kl=0.0")
     with pytest.raises(ConfigError, match="algo.multiplier"):
         _cfg("algo=ppo_lag", "algo.multiplier=exp")
+    with pytest.raises(ConfigError, match="eval_exploration"):
+        _cfg("eval_exploration=greedy")
     with pytest.raises(ConfigError, match="pi_lrr"):
         _cfg("algo=ppo_lag", "+algo.pi_lrr=0.1")
 
@@ -84,7 +86,7 @@ def test_ppo_lag_on_the_spy_game_raises_the_multiplier_and_resumes(tmp_path):
 
 
 def test_ppo_lag_on_a_navigation_env(tmp_path):
-    cfg = _cfg("algo=ppo_lag", *NAV, *SMALL, "algo.train_pi_iters=5")
+    cfg = _cfg("algo=ppo_lag", *NAV, *SMALL, "algo.train_pi_iters=5", "eval_exploration=random")
     metrics = run(cfg, tmp_path, progress=False)
     rows = _rows(tmp_path)
     assert len(rows) == 2 and float(rows[0]["train/epoch_episodes"]) == 30  # 6 worlds x 250 steps / 50
