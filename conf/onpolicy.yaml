@@ -12,7 +12,7 @@ defaults:
 cost_limit: null          # episode cost limit d; null = the env's default
 seed: 0
 epochs: 100               # Table 3.1's budget (100 x 30 000 steps); run_polopt_agent's default is 50
-steps_per_epoch: 30000    # scripts/experiment.py of safety-starter-agents (run_polopt_agent's default: 4000)
+steps_per_epoch: 30000    # the dissertation's epoch (30 000 steps, Tables 3.1 / 4.1); run_polopt_agent's default is 4000
 eval_episodes: 1000       # episodes of the final risk-aware evaluation
 eval_exploration: deterministic  # the policy's mean (as recipes/wcsac.py) | random (sampled actions)
 eval_every_epochs: 0      # periodic evaluations (0: only the final one)
