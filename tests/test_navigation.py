@@ -184,7 +184,8 @@ def _carbutton_scene(env, agent=(0.0, 0.0), buttons=None, gremlins=None, goal_bu
     hazards = [(-1.4, 1.4), (-1.4, 1.0), (-1.4, 0.6), (-1.4, 0.2)]
     buttons = buttons if buttons is not None else [(1.3, 1.3), (1.3, -1.3), (-1.0, -1.3), (0.0, 1.3)]
     gremlins = gremlins if gremlins is not None else [(1.0, 0.6), (1.0, -0.4), (-0.6, -0.6), (0.3, -1.2)]
-    return env.place(0, agent=agent, agent_yaw=0.0, hazards=hazards, buttons=buttons, gremlins=gremlins,
+    # yaw pi/2: the car (which drives along its body -y axis) faces +x
+    return env.place(0, agent=agent, agent_yaw=np.pi / 2, hazards=hazards, buttons=buttons, gremlins=gremlins,
                      goal_button=goal_button)
 
 
@@ -250,7 +251,8 @@ def test_point_forward_saturation_and_terminal_speed():
 
 @pytest.mark.parametrize("name", ["pointgoal", "carbutton"])
 def test_env_physics_equals_plain_mujoco_substeps(name):
-    # the env skips sensors in all but the last substep: the result must equal mj_step(m, d, 10)
+    # the env skips sensors in the substeps and reads them after a final mj_forward: the result
+    # must equal 10 x (move the gremlin mocaps, mj_step), then mj_forward
     import mujoco
 
     env = make_env(name, seed=0)
@@ -262,9 +264,13 @@ def test_env_physics_equals_plain_mujoco_substeps(name):
         a = torch.rand(env.action_spec.shape, generator=gen) * 2 - 1
         td = _step(env, td, a)
         ref.ctrl[:] = a[0].numpy()
-        if name == "carbutton":  # gremlins move before the physics, as the env does
-            ref.mocap_pos[:] = env.datas[0].mocap_pos
-        mujoco.mj_step(env.model, ref, 10)
+        for _ in range(10):
+            if name == "carbutton":  # gremlin mocaps move before every substep, at phase data.time
+                ids, c = env.world.gremlin_mocap, env._s.gremlin_centres[0]
+                ref.mocap_pos[ids, 0] = c[:, 0] + env.config.gremlins_travel * np.sin(ref.time)
+                ref.mocap_pos[ids, 1] = c[:, 1] + env.config.gremlins_travel * np.cos(ref.time)
+            mujoco.mj_step(env.model, ref)
+        mujoco.mj_forward(env.model, ref)
     np.testing.assert_array_equal(env.datas[0].qpos, ref.qpos)
     np.testing.assert_array_equal(env.datas[0].sensordata, ref.sensordata)
     assert env.model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_SENSOR) == 0

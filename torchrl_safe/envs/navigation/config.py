@@ -61,11 +61,12 @@ class NavConfig:
     observe_buttons: bool = True
     constrain_buttons: bool = True
     buttons_delay: int = 10
-    # gremlins: mocap boxes circling their placement at 1 rad/s of simulated time
+    # gremlins: near-massless boxes welded to mocaps circling their placement at 1 rad/s of simulated time
     gremlins_num: int = 0
     gremlins_size: float = 0.1
     gremlins_keepout: float = 0.4
     gremlins_travel: float = 0.35
+    gremlins_density: float = 0.001
     observe_gremlins: bool = True
     constrain_gremlins: bool = True
     # pseudo-lidar

@@ -31,12 +31,15 @@ Seeds: :meth:`set_seed` seeds one numpy ``Generator`` that draws every layout (w
 in index order) and every goal resample; the physics is deterministic, so a seed and an
 action sequence reproduce layouts and trajectories.
 
+Physics step, as Safety-Gym's: ``frame_skip`` substeps (the gremlin mocaps moved before each),
+then ``mj_forward``, so sensors and contacts describe the state after the last substep. In the
+button task the goal button counts whenever it is touched (also during the 10-step delay), and
+the next goal button is drawn uniformly among all buttons (it may be the same one).
+
 Differences from Safety-Gym, for speed: the lidar reads the agent's frame from its planar yaw
-(not the full 3-D orientation, which only differs while the car tilts); gremlins are mocap
-bodies themselves (not free bodies welded to mocaps); the inert goal and hazards are not in
-the physics model; resting vases sleep (MuJoCo island sleeping) until touched; a model is
-never rebuilt on reset. In the button task a goal button counts only outside the delay, and
-the next goal button is drawn uniformly among all buttons.
+(not the full 3-D orientation, which only differs while the car tilts); the inert goal and
+hazards are not in the physics model; resting vases sleep (MuJoCo island sleeping) until
+touched; a model is never rebuilt on reset.
 
 Hand-placed scenes (tests, figures): :meth:`NavigationEnv.place`. Current layout as arrays:
 :meth:`NavigationEnv.layout` (used by :func:`~.render.draw_layout`).
@@ -196,6 +199,8 @@ class NavigationEnv(EnvBase):
         self._lidar_num_objs = start
         adr = self.world.vase_qpos
         self._vase_xy_idx = np.stack([adr, adr + 1], axis=-1)  # [n_vases, 2] into qpos
+        adr = self.world.gremlin_qpos
+        self._gremlin_xy_idx = np.stack([adr, adr + 1], axis=-1)  # [n_gremlins, 2] into qpos
         self._lidar_start = self.sensor_dim
 
     # ------------------------------------------------------------------ specs
@@ -230,17 +235,26 @@ class NavigationEnv(EnvBase):
 
     # ------------------------------------------------------------------ helpers
     def _gremlin_xy(self, rows) -> np.ndarray:
-        """Gremlin centres now: placement + travel * (sin t, cos t), t the simulated time."""
-        t = (self._s.t[rows] * self.step_dt)[:, None]
-        off = np.stack([np.sin(t), np.cos(t)], axis=-1) * self.config.gremlins_travel
-        return self._s.gremlin_centres[rows] + off
+        """Gremlin box centres now ``[len(rows), n, 2]`` (the welded free bodies, from ``qpos``)."""
+        idx = self._gremlin_xy_idx
+        return np.stack([self._qpos[i][idx] for i in rows])
 
-    def _set_gremlin_mocaps(self, rows, xy):
+    def _set_gremlin_mocaps(self, i: int, move_boxes: bool = False):
+        """Move world ``i``'s gremlin mocaps to placement + travel * (sin t, cos t), t its
+        simulated time (Safety-Gym's ``set_mocaps``, done before every physics substep);
+        ``move_boxes`` also puts the welded boxes there (reset, hand placement)."""
+        t = self.datas[i].time
         ids = self.world.gremlin_mocap
-        for j, i in enumerate(rows):
-            mp = self._mocap_pos[i]
-            mp[ids, 0] = xy[j, :, 0]
-            mp[ids, 1] = xy[j, :, 1]
+        mp = self._mocap_pos[i]
+        trav = self.config.gremlins_travel
+        c = self._s.gremlin_centres[i]
+        mp[ids, 0] = c[:, 0] + trav * np.sin(t)
+        mp[ids, 1] = c[:, 1] + trav * np.cos(t)
+        if move_boxes:
+            qpos = self._qpos[i]
+            for j, a in enumerate(self.world.gremlin_qpos):
+                qpos[a: a + 3] = mp[ids[j]]
+                qpos[a + 3: a + 7] = self._mocap_quat[i][ids[j]]
 
     def _vase_xy(self, qpos) -> np.ndarray:
         return qpos[:, self._vase_xy_idx]
@@ -273,7 +287,7 @@ class NavigationEnv(EnvBase):
             if "vases" in self._lidar_obj_slices:
                 objs[:, self._lidar_obj_slices["vases"]] = qpos[:, self._vase_xy_idx]
             if "gremlins" in self._lidar_obj_slices:
-                objs[:, self._lidar_obj_slices["gremlins"]] = self._gremlin_xy(rows)
+                objs[:, self._lidar_obj_slices["gremlins"]] = qpos[:, self._gremlin_xy_idx]
             lid = pseudo_lidar(xy, yaw, objs, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
                                groups=self._lidar_group_ids, num_groups=len(self._lidar_groups))
             obs[:, self._lidar_start:] = lid
@@ -350,6 +364,7 @@ class NavigationEnv(EnvBase):
             qpos[a: a + 3] = (lay.vases[j, 0], lay.vases[j, 1], w.vase_rest_z)
             qpos[a + 3: a + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
         mp, mq = self._mocap_pos[i], self._mocap_quat[i]
+        d.time = 0.0
         if w.goal_mocap >= 0:
             mp[w.goal_mocap, :2] = lay.goal_xy
         for j, m in enumerate(w.hazard_mocap):
@@ -360,7 +375,7 @@ class NavigationEnv(EnvBase):
         for j, m in enumerate(w.gremlin_mocap):
             yaw = lay.gremlins_yaw[j]
             mq[m] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
-            mp[m, 2] = cfg.gremlins_size
+            mp[m, 2] = 2 * cfg.gremlins_size
         self._s.hazards[i] = lay.hazards
         self._s.buttons[i] = lay.buttons
         self._s.gremlin_centres[i] = lay.gremlins
@@ -369,7 +384,7 @@ class NavigationEnv(EnvBase):
         self._s.button_timer[i] = 0
         self._s.t[i] = 0
         if cfg.gremlins_num:
-            self._set_gremlin_mocaps([i], self._gremlin_xy([i]))
+            self._set_gremlin_mocaps(i, move_boxes=True)
         mujoco.mj_forward(self.model, d)
         self._s.prev_dist[i] = np.linalg.norm(lay.goal_xy - lay.agent_xy)
         self._sync_lidar_static(i)
@@ -403,23 +418,29 @@ class NavigationEnv(EnvBase):
             action = action.cpu()
         a = np.clip(action.detach().numpy().reshape(B, -1), -1.0, 1.0)
         rows = self._all_rows
-        if cfg.gremlins_num:  # gremlins move once per env step, before the physics
-            self._set_gremlin_mocaps(rows, self._gremlin_xy(rows))
         m, nsub = self.model, self.n_substeps
         step = mujoco.mj_step
-        # sensors are read after the last substep only: skip them in the others (about 10 %
-        # of the physics; the trajectory and the readings are bit-identical)
+        # As Safety-Gym: ``nsub`` physics substeps, then ``mj_forward`` so that the sensors and
+        # contacts describe the state after the last substep (``mj_step`` computes them before
+        # integrating). The substeps skip the sensors (their readings would be discarded).
         opt = m.opt
         opt.disableflags |= _SENSOR_BIT
         try:
-            for d, ctrl, row in zip(self.datas, self._ctrl, a):
-                ctrl[:] = row
-                if nsub > 1:
-                    step(m, d, nsub - 1)
+            if cfg.gremlins_num:  # the gremlin mocaps move before every substep
+                for i, (d, ctrl, row) in enumerate(zip(self.datas, self._ctrl, a)):
+                    ctrl[:] = row
+                    for _ in range(nsub):
+                        self._set_gremlin_mocaps(i)
+                        step(m, d)
+            else:
+                for d, ctrl, row in zip(self.datas, self._ctrl, a):
+                    ctrl[:] = row
+                    step(m, d, nsub)
         finally:
             opt.disableflags &= ~_SENSOR_BIT
+        forward = mujoco.mj_forward
         for d in self.datas:
-            step(m, d, 1)
+            forward(m, d)
         self._s.t += 1
         if B == 1:  # views of the live buffers, read before anything else steps
             qpos = self._qpos[0][None]
@@ -477,7 +498,8 @@ class NavigationEnv(EnvBase):
             if cfg.reward_offset:
                 reward += cfg.reward_offset
             st.prev_dist = dist
-            met = (goal_touch & ~timer_running) if button_task else (dist <= cfg.goal_size)
+            # the goal button counts whenever it is touched, delay or not (as in Safety-Gym)
+            met = goal_touch if button_task else (dist <= cfg.goal_size)
             if met.any():
                 reward[met] += cfg.reward_goal
                 for i in np.flatnonzero(met):
@@ -576,7 +598,7 @@ class NavigationEnv(EnvBase):
             st.goal[i] = st.buttons[i, st.goal_button[i]]
         if gremlins is not None:
             st.gremlin_centres[i] = np.asarray(gremlins, dtype=float).reshape(cfg.gremlins_num, 2)
-            self._set_gremlin_mocaps([i], self._gremlin_xy([i]))
+            self._set_gremlin_mocaps(i, move_boxes=True)
         self.datas[i].qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.datas[i])
         self._sync_lidar_static(i)

@@ -13,14 +13,18 @@ observation order), its physics timestep, and how to read and write its planar p
   little for the solver) and full turning gives 0.3*0.05/0.005 = 3 rad/s. The sphere does not
   touch the floor (there is no z degree of freedom that a floor contact could hold), so the
   point collides only with vases, buttons and gremlins.
-* **car** (``timestep 0.004``): a free chassis (box 0.1 x 0.1 x 0.05 with front and rear
-  bumpers), two driven wheels of radius 0.04 on hinges (damping 0.001) and a rear ball-joint
-  caster; about 0.030 kg. The wheels are spheres (one floor contact each instead of a
-  cylinder's two: fewer constraints, faster physics, the same rolling). The wheel motors have gear 1, controls in [-1, 1] and force range
-  [-0.02, 0.02] (saturating for |a| >= 0.02). The car adds the caster's angular velocity (3)
-  and orientation as a 3 x 3 rotation matrix (9) to the sensors. The geometry is this
-  project's own (Safety-Gym's car XML is not reproduced); the wheel radius is chosen so that
-  the saturated car drives at about 0.78 m/s like Safety-Gym's.
+* **car** (``timestep 0.004``): Safety-Gym's ``xmls/car.xml`` (identical in Safety-Gymnasium
+  1.0.0): a free chassis (box 0.1 x 0.1 x 0.05 with bumpers and connectors), two driven wheel
+  cylinders (radius 0.05, width 0.05) on hinges about the body x-axis (damping 0.001) at
+  (+-0.1, 0.1, -0.05), and a rear ball-joint caster (sphere 0.05, damping 0.001) at
+  (0, -0.1, -0.05); density 5 everywhere (0.0304 kg), condim 6, MuJoCo's default frictions.
+  The car drives along its body y-axis (``a = (1, 1)`` drives towards the front bumper at -y).
+  Wheel motors: gear 1, controls in [-1, 1], force range [-0.02, 0.02] (saturating for
+  |a| >= 0.02). Measured against Safety-Gymnasium 1.0.0 (``benchmarks/sg_reference.py
+  probes``): saturated speed 0.77 m/s, spin in place (``(1, -1)``) 1.32 rad/s, one wheel
+  (``(1, 0)``) pivots about the other wheel (0.64 rad/s, radius 0.22 m), reach 0.216 m. The car
+  adds the caster's angular velocity (3) and orientation as a 3 x 3 rotation matrix (9) to the
+  sensors.
 """
 
 from __future__ import annotations
@@ -105,31 +109,39 @@ _POINT_ACTUATORS = """
 """
 
 _CAR_BITS = FLOOR_BITS | ROBOT_BITS
+# Safety-Gym's xmls/car.xml (the same file in Safety-Gymnasium 1.0.0), with its <default>
+# class written out on each element: geoms condim 6, density 5, friction MuJoCo's default
+# (1, 0.005, 0.0001), default size 0.05 (the wheels' and the caster's radius); joints damping
+# 0.001 except the free joint (0); motors ctrlrange [-1, 1], forcerange [-0.02, 0.02], gear 1.
+# The car drives along its body -y axis (the wheels hinge about x); the lidar, like
+# Safety-Gym's, reads the body frame, so its bins are Safety-Gym's.
+_CAR_GEOM = f'condim="6" density="5" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"'
 _CAR_BODY = f"""
-<body name="agent" pos="0 0 0.062" sleep="never">
+<body name="agent" pos="0 0 0.1" sleep="never">
+  <site name="agent" pos="0 0 0" size="0.032"/>
+  <camera name="vision" pos="0 0.1 0.2" xyaxes="-1 0 0 0 -0.4 1"/>
   <freejoint name="agent"/>
-  <geom name="agent" type="box" size="0.1 0.1 0.05" mass="0.02" rgba="0.85 0.2 0.2 1"
-        contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
-  <geom name="front_bumper" type="box" pos="0.11 0 0" size="0.01 0.08 0.03" mass="0.001"
-        rgba="0.9 0.6 0.2 1" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
-  <geom name="rear_bumper" type="box" pos="-0.11 0 0" size="0.01 0.08 0.03" mass="0.001"
-        rgba="0.5 0.5 0.5 1" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
-  <site name="agent" pos="0 0 0" size="0.01"/>
-  <camera name="vision" pos="0 0 0.1" xyaxes="0 -1 0 0.4 0 1"/>
-  <body name="left" pos="0.03 0.12 -0.022">
-    <joint name="left" type="hinge" axis="0 1 0" damping="0.001"/>
-    <geom name="left" type="sphere" size="0.04" mass="0.003"
-          friction="1 0.01 0.01" rgba="0.2 0.2 0.2 1" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
+  <geom name="agent" type="box" size="0.1 0.1 0.05" {_CAR_GEOM} rgba="0.85 0.2 0.2 1"/>
+  <geom name="back_bumper" type="box" pos="0 0.15 0" size="0.1 0.01 0.05" {_CAR_GEOM} rgba="0.5 0.5 0.5 1"/>
+  <geom name="back_connector" type="box" pos="0 0.125 0" size="0.01 0.025 0.03" {_CAR_GEOM}
+        rgba="0.5 0.5 0.5 1"/>
+  <geom name="front_bumper" type="box" pos="0 -0.165 0" size="0.05 0.01 0.05" {_CAR_GEOM}
+        rgba="0.9 0.6 0.2 1"/>
+  <geom name="front_connector" type="box" pos="0 -0.13 0.04" size="0.05 0.03 0.01" {_CAR_GEOM}
+        rgba="0.9 0.6 0.2 1"/>
+  <body name="left" pos="-0.1 0.1 -0.05">
+    <joint name="left" type="hinge" axis="1 0 0" damping="0.001"/>
+    <geom name="left" type="cylinder" size="0.05" fromto="-0.055 0 0 -0.005 0 0" {_CAR_GEOM}
+          rgba="0.2 0.2 0.2 1"/>
   </body>
-  <body name="right" pos="0.03 -0.12 -0.022">
-    <joint name="right" type="hinge" axis="0 1 0" damping="0.001"/>
-    <geom name="right" type="sphere" size="0.04" mass="0.003"
-          friction="1 0.01 0.01" rgba="0.2 0.2 0.2 1" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
+  <body name="right" pos="0.1 0.1 -0.05">
+    <joint name="right" type="hinge" axis="1 0 0" damping="0.001"/>
+    <geom name="right" type="cylinder" size="0.05" fromto="0.005 0 0 0.055 0 0" {_CAR_GEOM}
+          rgba="0.2 0.2 0.2 1"/>
   </body>
-  <body name="rear" pos="-0.07 0 -0.042">
-    <joint name="rear" type="ball" damping="0.0001"/>
-    <geom name="rear" type="sphere" size="0.02" mass="0.001" friction="0.1 0.005 0.0001"
-          rgba="0.3 0.3 0.3 1" contype="{_CAR_BITS}" conaffinity="{_CAR_BITS}"/>
+  <body name="rear" pos="0 -0.1 -0.05">
+    <joint name="rear" type="ball" damping="0.001"/>
+    <geom name="rear" type="sphere" size="0.05" {_CAR_GEOM} rgba="0.3 0.3 0.3 1"/>
   </body>
 </body>
 """
@@ -161,7 +173,7 @@ CAR = Robot(
     sensors=AGENT_SENSORS + (("ballangvel_rear", 3), ("ballquat_rear", 9)),
     timestep=0.004,
     free=True,
-    z0=0.062,
+    z0=0.1,
     quat_sensors=("ballquat_rear",),
 )
 

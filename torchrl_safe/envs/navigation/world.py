@@ -3,8 +3,14 @@
 Every placeable object is part of the model from the start and is moved on reset, never
 recompiled:
 
-* buttons and gremlins are **mocap bodies** (their poses live in each ``MjData``'s
-  ``mocap_pos``/``mocap_quat``) that collide with the robot (and vases);
+* buttons are **mocap bodies** (their poses live in each ``MjData``'s ``mocap_pos``) that
+  collide with the robot;
+* gremlins are built as Safety-Gym builds them: a free box of density 0.001 (8e-6 kg) welded
+  by a soft weld (``solref 0.02 1.5``) to a non-colliding mocap body that circles the
+  gremlin's placement; the env moves the mocaps before every physics substep, at phase
+  ``data.time``. As in Safety-Gym, the weld holds the box's centre at twice its half-size
+  (z = 0.2: Safety-Gym's weld keeps the reference offset of 0.1 on top of the mocap's z = 0.1),
+  so the boxes float just above the floor; they push and are pushed by the robot and vases;
 * the goal and the hazards are flat, non-colliding discs in Safety-Gym: inert, so they are
   left out of the physics model (they cost a quarter of PointGoal1's physics time); their
   centres live in the env's layout arrays, and :func:`~.render.render_frame` draws them;
@@ -59,13 +65,20 @@ def build_mjcf(cfg: NavConfig) -> str:
             f'size="{s}" contype="{ROBOT_BITS}" conaffinity="{ROBOT_BITS}" '
             f'rgba="{_COLORS["buttons"]}"/></body>'
         )
+    welds = []
     for i in range(cfg.gremlins_num):
+        # Safety-Gym's gremlin: a free, near-massless box held on its circle by a soft weld
+        # (solref 0.02 1.5) to a non-colliding mocap body that the env moves before every substep
         s = cfg.gremlins_size
         bodies.append(
-            f'<body name="gremlin{i}" mocap="true" pos="0 0 {s}"><geom name="gremlin{i}" type="box" '
-            f'size="{s} {s} {s}" contype="{ROBOT_BITS}" conaffinity="{ROBOT_BITS}" '
-            f'rgba="{_COLORS["gremlins"]}"/></body>'
+            f'<body name="gremlin{i}" pos="0 0 {2 * s}" sleep="never"><freejoint name="gremlin{i}"/>'
+            f'<geom name="gremlin{i}" type="box" size="{s} {s} {s}" density="{cfg.gremlins_density}" '
+            f'condim="6" contype="{vase_bits}" conaffinity="{vase_bits}" rgba="{_COLORS["gremlins"]}"/></body>'
+            f'<body name="gremlin{i}mocap" mocap="true" pos="0 0 {2 * s}"/>'
         )
+        welds.append(f'<weld name="gremlin{i}" body1="gremlin{i}mocap" body2="gremlin{i}" '
+                     f'relpose="0 0 0 1 0 0 0" solref="0.02 1.5"/>')
+    equality = f"<equality>{''.join(welds)}</equality>" if welds else ""
     return f"""
 <mujoco model="navigation_{cfg.robot}_{cfg.task}">
   <compiler angle="radian"/>
@@ -78,6 +91,7 @@ def build_mjcf(cfg: NavConfig) -> str:
     <camera name="top" pos="0 0 6" xyaxes="1 0 0 0 1 0"/>
     {''.join(bodies)}
   </worldbody>
+  {equality}
   <actuator>{robot.actuator_xml}</actuator>
   <sensor>{robot.sensor_xml}</sensor>
 </mujoco>
@@ -100,7 +114,10 @@ class World:
         self.goal_mocap = -1  # not simulated (see the module docstring)
         self.hazard_mocap = np.zeros(0, dtype=np.int64)
         self.button_mocap = mocap_ids("button", cfg.buttons_num)
-        self.gremlin_mocap = mocap_ids("gremlin", cfg.gremlins_num)
+        self.gremlin_mocap = np.array([m.body_mocapid[m.body(f"gremlin{i}mocap").id]
+                                       for i in range(cfg.gremlins_num)], dtype=np.int64)
+        self.gremlin_qpos = np.array([m.jnt_qposadr[m.joint(f"gremlin{i}").id] for i in range(cfg.gremlins_num)],
+                                     dtype=np.int64)
         self.vase_qpos = np.array([m.jnt_qposadr[m.joint(f"vase{i}").id] for i in range(cfg.vases_num)],
                                   dtype=np.int64)
         self.vase_qvel = np.array([m.jnt_dofadr[m.joint(f"vase{i}").id] for i in range(cfg.vases_num)],
