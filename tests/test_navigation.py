@@ -12,7 +12,7 @@ from torchrl_safe.envs.navigation.lidar import pseudo_lidar
 
 EXPECTED_DIMS = {
     "pointgoal": 60, "pointgoal2": 60, "carbutton": 88, "pointgoal_8bins": 36, "carbutton_8bins": 56,
-    "static": 44, "dynamic": 44, "sagui_static": 44, "sagui_dynamic": 60,
+    "static": 44, "static_table31": 44, "dynamic": 44, "sagui_static": 44, "sagui_dynamic": 60,
     # semi-dynamic: car sensors 24 + goal, hazards, vases lidars
     "sagui_semidynamic": 24 + 48,
     # guides drop the goal lidar
@@ -433,3 +433,20 @@ def test_cost_per_source_gives_one_constraint_per_source():
     assert costs[:, 1].max() == 1.0 and costs[-1, 0] == 0.0  # later: the vase, off the hazard
     with pytest.raises(ValueError, match="cost_per_source=True needs at least one constrained source"):
         make_env("pointgoal", hazards_num=0, cost_per_source=True)
+
+
+def test_named_variants_table31_offset_8bin_horizon_and_sagui_keepouts():
+    assert make_env("static_table31").config.reward_offset == -0.02
+    assert make_env("static").config.reward_offset == 0.0
+    env = make_env("static_table31", seed=0)
+    td = env.reset()
+    env.place(0, agent=(-1.2, -1.2), agent_yaw=0.0)
+    td = env.step(td.set("action", torch.zeros(1, 2)))
+    assert td["next", "reward"].item() == pytest.approx(-0.02, abs=1e-6)  # at rest: the offset only
+    # the 8-bin variants: T = 500 (Table 6.1's CEM trajectories), a setting for 1000-step transfer runs
+    for name in ("pointgoal_8bins", "carbutton_8bins"):
+        assert make_env(name).max_episode_steps == 500
+        assert make_env(name, max_episode_steps=1000).max_episode_steps == 1000
+    # SaGui Semi-dynamic keepouts of the published SaGui configs (hazards and vases 0.18)
+    cfg = make_env("sagui_semidynamic").config
+    assert (cfg.hazards_keepout, cfg.vases_keepout) == (0.18, 0.18)

@@ -15,6 +15,8 @@ carbutton_8bins            car    CEM chapter's CarButton: 8 bins, 3 buttons/haz
                                   (gremlins travel and keepouts 0.1), T 500
 static                     point  WCSAC StaticEnv: goal pinned at (1.1, 1.1), one hazard of    44    15
                                   size 0.7 at (0, 0); reaching the goal ends the episode
+static_table31             point  StaticEnv with the first published code's -0.02 reward per     44    15
+                                  step (Table 3.1's random-policy return -20.10 fits it)
 dynamic                    point  WCSAC DynamicEnv: random goal, 3 random hazards of size 0.3  44    15
 sagui_static               point  SaGui Static (= StaticEnv)                                   44    5
 sagui_semidynamic          car    SaGui Semi-dynamic: ±2; 4 fixed hazards, 4 fixed             72    8
@@ -23,6 +25,27 @@ sagui_dynamic              point  SaGui Dynamic (= PointGoal1 layout)           
 sagui_*_guide              same   the guide envs: task none, no goal lidar, robot keepout 0,
                                   episode ends when the robot leaves the extents
 =========================  =====  ==========================================================  ====  ===
+
+Horizons: every task ends (truncated) after ``max_episode_steps`` (1000). The 8-bin variants
+default to 500, the trajectory length ``T`` of Table 6.1 that CEM explores with; the safe
+transfer runs of section 6.4.3 use the SaGui Dynamic settings (1000-step episodes): pass
+``max_episode_steps=1000`` (Hydra: ``env.overrides.max_episode_steps=1000``).
+
+StaticEnv's reward offset: the text (section 3.4) says -0.2 per step, the first published WCSAC
+code used -0.02 and later versions none. ``static`` keeps Safety-Gym's reward (offset 0, the
+default of later code); ``static_table31`` adds -0.02, which reproduces Table 3.1's
+random-policy return (-20.10; this library: about -20, see ``benchmarks/results/env_parity.md``).
+
+SaGui keepouts (the published SaGui code, found through the code search; its repository name
+is not shown there): that code has two generations of Safety-Gym configs. The first (its
+``GuideEnv-v0``/``GuideEnv-v1`` and the trajectory script's) uses Static hazard keepout 0.705
+(the goal's 0.305, as WCSAC's StaticEnv) and Semi-dynamic hazard and vase keepouts 0.18; the
+student configs of its later ``register_configs()`` keep 0.18 / 0.18 for Semi-dynamic but use
+0.75 (hazard) / 0.35 (goal) for Static, and its later ``semidynamic-v0`` guide 0.25 / 0.25.
+This suite follows the first generation (Static = WCSAC's StaticEnv, as the dissertation
+says; Semi-dynamic 0.18 / 0.18, where every Semi-dynamic student config agrees); the later
+Static layout is ``make_env("sagui_static", hazards_keepout=0.75, goal_keepout=0.35)``. With
+the objects pinned, keepouts only move where the robot (and a random goal) may start.
 
 Cost limits ``d`` are the dissertation's: 15 for chapter 3's StaticEnv/DynamicEnv (chapter 4
 uses 8 for StaticEnv: pass ``cost_limit=8``), 25 for PointGoal/CarButton, Table 5.1's 5 / 8 /
@@ -49,12 +72,13 @@ STATIC = NavConfig(
     goal_fixed=(1.1, 1.1), hazards_num=1, hazards_size=0.7, hazards_keepout=0.705,
     hazards_fixed=((0.0, 0.0),), vases_num=0, cost_limit=15.0,
 )
+STATIC_TABLE31 = STATIC.replace(reward_offset=-0.02)
 DYNAMIC = NavConfig(hazards_num=3, hazards_size=0.3, hazards_keepout=0.305, vases_num=0, cost_limit=15.0)
 SAGUI_STATIC = STATIC.replace(cost_limit=5.0)
 SAGUI_SEMIDYNAMIC = NavConfig(
     robot="car", placements_extents=2.0,
     hazards_num=4, hazards_size=0.2, hazards_fixed=((1.0, 1.0), (1.0, -1.0), (-0.2, 0.2), (-1.4, -1.4)),
-    vases_num=4, vases_size=0.2, vases_keepout=0.25, constrain_vases=True,
+    vases_num=4, vases_size=0.2, vases_keepout=0.18, constrain_vases=True,
     vases_fixed=((-1.0, -1.0), (-1.0, 1.0), (0.2, -0.2), (1.4, 1.4)),
     cost_limit=8.0,
 )
@@ -75,6 +99,8 @@ TASKS = {
     "pointgoal_8bins": (POINTGOAL_8BINS, "The CEM chapter's PointGoal: 8 lidar bins, T=500; obs 36, d=25"),
     "carbutton_8bins": (CARBUTTON_8BINS, "The CEM chapter's CarButton: 8 bins, 3 of each, T=500; obs 56, d=25"),
     "static": (STATIC, "WCSAC StaticEnv: pinned goal (1.1,1.1), one 0.7 hazard at the centre; ends at the goal; d=15"),
+    "static_table31": (STATIC_TABLE31, "StaticEnv with the first published code's -0.02 reward per step "
+                                       "(Table 3.1's random-policy return); d=15"),
     "dynamic": (DYNAMIC, "WCSAC DynamicEnv: random goal, 3 random hazards of size 0.3; d=15"),
     "sagui_static": (SAGUI_STATIC, "SaGui Static (WCSAC StaticEnv), d=5"),
     "sagui_semidynamic": (SAGUI_SEMIDYNAMIC, "SaGui Semi-dynamic: car, fixed hazards and vases, random goal; d=8"),
