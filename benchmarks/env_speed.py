@@ -8,6 +8,12 @@ For each env and batch size B, three numbers are measured in the same run:
   every world, more where a task ends early); best and median over ``--reps`` chunks;
 * ``raw``: the physical reference, a plain Python loop over B ``MjData`` of the same model
   doing ``mj_step(model, data, 10)`` with random controls, no lidar, reward or tensordicts;
+* ``raw+fwd``: the same loop plus the final ``mj_forward`` each env step (the physics the env
+  must do: sensors and contacts are read after the last substep, as in Safety-Gym);
+* ``floor``: torchrl's own ``EnvBase`` floor, a trivial native env (one sphere on a slide
+  joint, one ``mj_step`` per env step, observation/cost/reward/done entries of the same shapes,
+  output built as a plain ``TensorDict``) stepped the same way, in the same run;
+  ``x floor`` = env time per step / floor time per step (the issue's B = 1 target: <= 1.3);
 * ``pointgoal -obs_parts``: the same env without the ``("obs_parts", ...)`` entries;
 * ``reset``: milliseconds of a full ``env.reset()`` of all B worlds, and per world.
 
@@ -17,8 +23,8 @@ alternate so that both see the same load, and the best chunk of each is kept. Th
 average is printed as a caveat. ``ratio = env best / raw best`` is the fraction of the raw
 physics speed kept.
 
-Targets (PointGoal1, this 2-core machine): >= 5 000 env-steps/s at B = 1, >= 20 000 at
-B = 16, resets under 5 ms.
+Targets (issue 15): at B = 1 within 1.3x of the ``floor``; at B = 16 at least 85 % of raw
+stepping (``ratio``); resets under 5 ms.
 
     PYTHONPATH=. python benchmarks/env_speed.py [--envs pointgoal carbutton] [--reps 4]
 """
@@ -32,6 +38,9 @@ import time
 import mujoco
 import numpy as np
 import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
 
 from torchrl_safe.envs import make_env
 from torchrl_safe.envs.navigation import TASKS
@@ -41,6 +50,65 @@ def _timed(fn, *args):
     c0, w0 = time.process_time(), time.perf_counter()
     fn(*args)
     return time.process_time() - c0, time.perf_counter() - w0
+
+
+class FloorEnv(EnvBase):
+    """torchrl's per-step floor: a trivial MuJoCo model behind a native ``EnvBase``."""
+
+    _has_frame_skip = True
+
+    def __init__(self, B: int, obs_dim: int, max_steps: int = 1000):
+        super().__init__(batch_size=torch.Size([B]))
+        self.model = mujoco.MjModel.from_xml_string(
+            '<mujoco><worldbody><body><joint name="x" type="slide" axis="1 0 0"/><geom type="sphere" size="0.1"/>'
+            '</body></worldbody><actuator><motor joint="x" ctrlrange="-1 1"/><motor joint="x" ctrlrange="-1 1"/>'
+            '</actuator></mujoco>')
+        self.datas = [mujoco.MjData(self.model) for _ in range(B)]
+        self.obs_dim, self.max_steps, self.t = obs_dim, max_steps, 0
+        bs = self.batch_size
+        self.observation_spec = Composite(observation=Unbounded((B, obs_dim)), cost=Unbounded((B, 1)), shape=bs)
+        self.action_spec = Bounded(-1.0, 1.0, (B, 2))
+        self.reward_spec = Unbounded((B, 1))
+
+    def _out(self, done: bool):
+        B = self.batch_size[0]
+        flags = torch.full((B, 1), done)
+        return TensorDict({"observation": torch.zeros(B, self.obs_dim), "cost": torch.zeros(B, 1),
+                           "reward": torch.zeros(B, 1), "done": flags, "terminated": torch.zeros(B, 1, dtype=torch.bool),
+                           "truncated": flags.clone()}, batch_size=self.batch_size)
+
+    def _reset(self, td=None):
+        self.t = 0
+        out = self._out(False)
+        del out["reward"]
+        return out
+
+    def _step(self, td):
+        a = td["action"].numpy()
+        for d, row in zip(self.datas, a):
+            d.ctrl[:] = row
+            mujoco.mj_step(self.model, d)
+        self.t += 1
+        return self._out(self.t >= self.max_steps)
+
+    def _set_seed(self, seed):
+        pass
+
+
+def measure_floor(B: int, reps: int, obs_dim: int = 60, steps: int = 1000) -> float:
+    """Best-of-``reps`` world-steps per second of :class:`FloorEnv` (CPU time)."""
+    env = FloorEnv(B, obs_dim, steps)
+    bank = [torch.rand(B, 2) * 2 - 1 for _ in range(256)]
+    state = {"td": env.reset()}
+
+    def run():
+        td = state["td"]
+        for k in range(steps):
+            td["action"] = bank[k % 256]
+            _, td = env.step_and_maybe_reset(td)
+        state["td"] = td
+
+    return max(steps * B / _timed(run)[0] for _ in range(reps))
 
 
 def measure(name: str, B: int, reps: int, seed: int = 0, **overrides):
@@ -77,16 +145,27 @@ def measure(name: str, B: int, reps: int, seed: int = 0, **overrides):
                 d.ctrl[:] = a[i]
                 mujoco.mj_step(m, d, nsub)
 
-    env_cpu, env_wall, raw_cpu = [], [], []
+    def run_raw_fwd():
+        for k in range(steps):
+            a = raw_bank[k % 256]
+            for i, d in enumerate(datas):
+                d.ctrl[:] = a[i]
+                mujoco.mj_step(m, d, nsub)
+                mujoco.mj_forward(m, d)
+
+    env_cpu, env_wall, raw_cpu, fwd_cpu = [], [], [], []
     for _ in range(reps):
         c, w = _timed(run_env)
         env_cpu.append(steps * B / c)
         env_wall.append(steps * B / w)
         c, _ = _timed(run_raw)
         raw_cpu.append(steps * B / c)
+        c, _ = _timed(run_raw_fwd)
+        fwd_cpu.append(steps * B / c)
     n_reset = 20
     rc, _ = _timed(lambda: [env.reset() for _ in range(n_reset)])
-    return max(env_cpu), float(np.median(env_cpu)), max(env_wall), max(raw_cpu), rc / n_reset * 1e3
+    return (max(env_cpu), float(np.median(env_cpu)), max(env_wall), max(raw_cpu), max(fwd_cpu),
+            rc / n_reset * 1e3)
 
 
 def main():
@@ -98,8 +177,12 @@ def main():
     torch.set_num_threads(1)
     load0 = os.getloadavg()
     print(f"cores: {os.cpu_count()}  load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
+    floor = {B: measure_floor(B, args.reps) for B in args.batch_sizes}
+    print("floor (trivial native EnvBase, same stepping): "
+          + ", ".join(f"B={B}: {v:.0f} world-steps/s" for B, v in floor.items()))
     header = (f"{'env':<24} {'B':>3} {'env/s best':>10} {'env/s med':>10} {'wall best':>10} "
-              f"{'raw/s best':>10} {'ratio':>6} {'reset ms':>9} {'ms/world':>9}")
+              f"{'raw/s best':>10} {'ratio':>6} {'raw+fwd/s':>10} {'ratio':>6} {'x floor':>7} "
+              f"{'reset ms':>9} {'ms/world':>9}")
     print(header)
     print("-" * len(header))
     rows = [(n, {}) for n in args.envs]
@@ -109,9 +192,10 @@ def main():
         label = name + (" -obs_parts" if overrides else "")
         for B in args.batch_sizes:
             reps = args.reps if B == 1 else max(2, args.reps // 2)
-            best, med, wall, raw, reset_ms = measure(name, B, reps, **overrides)
+            best, med, wall, raw, fwd, reset_ms = measure(name, B, reps, **overrides)
             print(f"{label:<24} {B:>3} {best:>10.0f} {med:>10.0f} {wall:>10.0f} {raw:>10.0f} "
-                  f"{best / raw:>6.2f} {reset_ms:>9.2f} {reset_ms / B:>9.3f}", flush=True)
+                  f"{best / raw:>6.2f} {fwd:>10.0f} {best / fwd:>6.2f} {floor[B] / best:>7.2f} "
+                  f"{reset_ms:>9.2f} {reset_ms / B:>9.3f}", flush=True)
     load1 = os.getloadavg()
     print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}"
           "  (above ~1 the 2 cores were shared: wall-time numbers are then pessimistic)")
