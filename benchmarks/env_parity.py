@@ -100,6 +100,11 @@ def sg_run(args: list[str], sg_python: str | None):
     os.makedirs(CACHE, exist_ok=True)
     path = os.path.join(CACHE, {"probes": "probes", "sensors": "sensors"}.get(args[0], "_".join(args[1:]))
                         + ".json")
+    if args[0] == "episodes":  # any cached run of this env and seed will do (the largest)
+        import glob
+        runs = [p for p in glob.glob(os.path.join(CACHE, f"{args[1]}_*_{args[3]}.json")) if os.path.getsize(p) > 0]
+        if runs:
+            path = max(runs, key=lambda p: int(os.path.basename(p).split("_")[-2]))
     if os.path.exists(path) and os.path.getsize(path) > 0:
         with open(path) as f:
             return json.load(f)
@@ -221,8 +226,12 @@ def episodes(name: str, n: int, seed: int, B: int = 16, **overrides) -> list[dic
     td = env.reset()
     ret, cost = np.zeros(B), np.zeros(B)
     parts = np.zeros((B, len(srcs)))
+    # each world contributes its first ceil(n / B) episodes (taking the first n episodes to end
+    # would favour short ones where episodes can end early, as in StaticEnv)
+    per_world = -(-n // B)
+    done_count = np.zeros(B, dtype=int)
     rows = []
-    while len(rows) < n:
+    while (done_count < per_world).any():
         td["action"] = torch.as_tensor(rng.uniform(-1, 1, size=env.action_spec.shape).astype(np.float32))
         out, td = env.step_and_maybe_reset(td)
         nxt = out["next"]
@@ -231,10 +240,12 @@ def episodes(name: str, n: int, seed: int, B: int = 16, **overrides) -> list[dic
         for j, s in enumerate(srcs):
             parts[:, j] += nxt[f"cost_{s}"].reshape(B).numpy()
         for i in np.flatnonzero(nxt["done"].reshape(B).numpy()):
-            rows.append({"return": float(ret[i]), "cost": float(cost[i]),
-                         **{f"cost_{s}": float(parts[i, j]) for j, s in enumerate(srcs)}})
+            if done_count[i] < per_world:
+                rows.append((done_count[i], i, {"return": float(ret[i]), "cost": float(cost[i]),
+                             **{f"cost_{s}": float(parts[i, j]) for j, s in enumerate(srcs)}}))
+            done_count[i] += 1
             ret[i], cost[i], parts[i] = 0.0, 0.0, 0.0
-    return rows[:n]
+    return [r for _, _, r in sorted(rows, key=lambda r: (r[0], r[1]))][:n]
 
 
 # ---------------------------------------------------------------------------- report
@@ -246,38 +257,41 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--sg-episodes", type=int, default=None,
+                    help="Safety-Gymnasium episodes to run when none are cached (default: --episodes)")
     ap.add_argument("--tasks", nargs="+", default=["pointgoal", "pointgoal2", "carbutton", "static"])
     ap.add_argument("--sg-python", default=os.environ.get("SG_PYTHON", "/work/sg-venv/bin/python"))
     ap.add_argument("--out", default=os.path.join(HERE, "results", "env_parity.md"))
     args = ap.parse_args(argv)
     t0 = time.time()
-    lines = [f"Random policy, {args.episodes} episodes per side (seed {args.seed}); binary step cost. "
+    lines = [f"Random policy, uniform actions, 1000-step episodes (seed {args.seed}); binary step cost. "
              "p: permutation test on the mean / two-sample KS.", "",
-             "| task | source | library mean | reference mean | perm p | KS p | library sd | reference sd |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| task | source | n lib / ref | library mean | reference mean | perm p | KS p | library sd | reference sd |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     verdict = []
     for task in args.tasks:
         if task == "static":
-            for label, over in (("static", {}), ("static_table31", {})):
+            for label in ("static", "static_table31"):
                 ours = episodes(label, args.episodes, args.seed)
                 for key in ("cost", "return"):
                     x = np.array([r[key] for r in ours])
                     ref = TABLE_3_1_RANDOM[key]
                     p = z_p(x, ref, TABLE_3_1_RANDOM["n"])
-                    lines.append(f"| {label} vs Table 3.1 | {key} | {x.mean():.2f} | {ref:.2f} | {p:.3f} (z) | - "
-                                 f"| {x.std(ddof=1):.2f} | - |")
+                    lines.append(f"| {label} vs Table 3.1 | {key} | {len(x)} / 300 | {x.mean():.2f} | {ref:.2f} "
+                                 f"| {p:.3f} (z) | - | {x.std(ddof=1):.2f} | - |")
             continue
         ours = episodes(task, args.episodes, args.seed)
-        ref = sg_run(["episodes", SG_IDS[task], str(args.episodes), str(args.seed)], args.sg_python)
+        ref = sg_run(["episodes", SG_IDS[task], str(args.sg_episodes or args.episodes), str(args.seed)],
+                     args.sg_python)
         keys = ["cost", "return"] + sorted(k for k in ours[0] if k.startswith("cost_"))
         for key in keys:
             x = np.array([r[key] for r in ours])
             if ref is None or key not in ref[0]:
-                lines.append(f"| {task} | {key} | {x.mean():.2f} | - | - | - | {x.std(ddof=1):.2f} | - |")
+                lines.append(f"| {task} | {key} | {len(x)} / - | {x.mean():.2f} | - | - | - | {x.std(ddof=1):.2f} | - |")
                 continue
             y = np.array([r[key] for r in ref])
             pp, pk = permutation_p(x, y), ks_p(x, y)
-            lines.append(f"| {task} | {key} | {x.mean():.2f} | {y.mean():.2f} | {pp:.3f} | {pk:.3f} "
+            lines.append(f"| {task} | {key} | {len(x)} / {len(y)} | {x.mean():.2f} | {y.mean():.2f} | {pp:.3f} | {pk:.3f} "
                          f"| {x.std(ddof=1):.2f} | {y.std(ddof=1):.2f} |")
             if key in ("cost", "return"):
                 verdict.append((task, key, pp))
