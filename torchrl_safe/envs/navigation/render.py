@@ -62,6 +62,8 @@ def draw_layout(env_or_layout, world: int = 0, trajectory=None, ax=None, title: 
             tr = np.asarray(tr.detach().cpu() if hasattr(tr, "detach") else tr)
             ax.plot(tr[:, 0], tr[:, 1], **kw)
     a, yaw = np.asarray(lay["agent"]), lay["agent_yaw"]
+    if lay.get("robot") == "car":  # Safety-Gym's car drives along its body -y axis
+        yaw = yaw - np.pi / 2
     ax.add_patch(Circle(a, 0.1, color="tab:red", zorder=5))
     tip = a + 0.2 * np.array([np.cos(yaw), np.sin(yaw)])
     side = 0.06 * np.array([-np.sin(yaw), np.cos(yaw)])
