@@ -433,9 +433,15 @@ class NavigationEnv(EnvBase):
                         self._set_gremlin_mocaps(i)
                         step(m, d)
             else:
+                # every world was left forwarded at its current state (reset, place and the
+                # previous step end with mj_forward), so the first substep starts at mj_step2:
+                # the same numbers as mj_step without recomputing its first half
+                step2 = mujoco.mj_step2
                 for d, ctrl, row in zip(self.datas, self._ctrl, a):
                     ctrl[:] = row
-                    step(m, d, nsub)
+                    step2(m, d)
+                    if nsub > 1:
+                        step(m, d, nsub - 1)
         finally:
             opt.disableflags &= ~_SENSOR_BIT
         forward = mujoco.mj_forward
