@@ -41,3 +41,36 @@ def test_state_of_another_env_is_refused():
         set_env_state(make_env("pointgoal", batch_size=3, seed=0), state)
     with pytest.raises(ValueError, match="SpyEnv"):
         set_env_state(make_env("spy_unimodal", batch_size=2, seed=0), state)
+
+
+def test_restore_mid_gremlin_encounter_continues_bit_for_bit():
+    # the welded gremlin boxes (free bodies), their mocaps (mocap_pos/quat) and the clock that
+    # drives them (data.time) are all in the saved state: restoring while a gremlin presses on
+    # the car continues the encounter exactly
+    import math
+
+    import numpy as np
+
+    env = make_env("carbutton", batch_size=1, seed=0)
+    env.reset()
+    far = np.array([20.0, 20.0])
+    start = far + 0.35 * np.array([math.sin(1.0), math.cos(1.0)])
+    env.place(0, agent=start, agent_yaw=0.0, buttons=[(-20.0 - 3 * i, 20.0) for i in range(4)],
+              gremlins=[tuple(far)] + [(-20.0 - 3 * i, -20.0) for i in range(1, 4)])
+    zero = torch.zeros(1, 2)
+    for _ in range(30):  # the gremlin reaches the car after about 1 s (25 steps)
+        td = env.step(_act(zero))["next"]
+    assert td["cost_gremlins"].item() == 1.0
+    other = make_env("carbutton", batch_size=1, seed=5)
+    other.reset()
+    set_env_state(other, env_state(env))
+    for _ in range(50):
+        a, b = env.step(_act(zero))["next"], other.step(_act(zero))["next"]
+        for key in a.keys(True, True):
+            assert torch.equal(a[key], b[key]), key
+    np.testing.assert_array_equal(env.datas[0].mocap_pos, other.datas[0].mocap_pos)
+
+
+def _act(a):
+    from tensordict import TensorDict
+    return TensorDict({"action": a}, batch_size=[1])

@@ -588,6 +588,9 @@ class NavigationEnv(EnvBase):
                     setattr(d, f, int(v[i]))
                 else:
                     getattr(d, f)[...] = v[i].numpy()
+            # forwarded again under the restored sleep state: the next step starts at mj_step2
+            # (see _step), which needs the forward quantities an uninterrupted run would have
+            mujoco.mj_forward(self.model, d)
         for k, v in state["arrays"].items():
             old = getattr(self._s, k)
             if old.shape != tuple(v.shape):
