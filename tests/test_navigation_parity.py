@@ -26,8 +26,8 @@ SG_CAR_PIVOT_RATE = 0.6362  # rad/s, a = (1, 0)
 SG_CAR_PIVOT_RADIUS = 0.2221  # m, the body centre's circle under a = (1, 0)
 SG_CAR_SPEED = 0.7725  # m/s, a = (1, 1)
 SG_CAR_REACH = 0.2157  # m
-SG_CAR_GREMLIN_STEPS = 42  # cost steps in 6 s, car at rest 1 rad ahead of a gremlin
-SG_CAR_GREMLIN_SHOVE = 0.018  # m the car is moved meanwhile
+SG_CAR_GREMLIN_STEPS = 44  # cost steps in 6 s, car at rest 1 rad ahead of a gremlin
+SG_CAR_GREMLIN_SHOVE = 0.020  # m the car is moved meanwhile
 FIXTURE = os.path.join(os.path.dirname(__file__), "data", "sg_sensors.json")
 
 
