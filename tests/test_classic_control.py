@@ -2,9 +2,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe.envs import ConstrainedCartPoleEnv, ConstrainedMountainCarEnv, make_env
+from torchrl_safe.objectives.cem import mean_episode_cost
 
 
 @pytest.mark.parametrize("name,T,d", [("mountaincar", 400, 0.5), ("cartpole", 300, 5.0)])
@@ -85,3 +87,33 @@ def test_horizon_truncation():
     env = make_env("mountaincar", batch_size=2, seed=0, max_episode_steps=7)
     td = env.rollout(7, break_when_any_done=False)
     assert td["next", "truncated"][:, -1].all() and not td["next", "truncated"][:, :-1].any()
+
+
+def test_mountaincar_right_wall_stops_the_car():
+    """At x = 0.6 the velocity is zeroed (issue 13): the car must not stick to the wall at v = 0.07."""
+    env = ConstrainedMountainCarEnv(batch_size=(1,), seed=0)
+    env.reset()
+    env._state = torch.tensor([[0.59, 0.07]])
+    out = env.step(TensorDict({"action": torch.ones(1, 1)}, batch_size=[1]))["next"]
+    x, v = out["observation"][0].tolist()
+    assert x == pytest.approx(0.6) and v == 0.0
+    # pushing left from the wall moves the car away at once
+    out = env.step(TensorDict({"action": -torch.ones(1, 1)}, batch_size=[1]))["next"]
+    assert out["observation"][0, 0].item() < 0.6 and out["observation"][0, 1].item() < 0
+    old = ConstrainedMountainCarEnv(batch_size=(1,), seed=0, right_wall="none")
+    old.reset()
+    old._state = torch.tensor([[0.59, 0.07]])
+    out = old.step(TensorDict({"action": torch.ones(1, 1)}, batch_size=[1]))["next"]
+    assert out["observation"][0, 1].item() == pytest.approx(0.07)
+
+
+def test_cartpole_trajectory_cost_counts_every_step_of_a_row():
+    """Eq 6.10 averages over N_T trajectories of T steps: a terminating CartPole row holds several
+    episodes, whose costs the per-trajectory estimate sums (the per-episode one divides)."""
+    env = ConstrainedCartPoleEnv(batch_size=(4,), seed=0, cost_x=0.0)  # every step with x != 0 costs
+    td = env.rollout(300, break_when_any_done=False)
+    cost, done = td["next", "cost"], td["next", "done"]
+    assert done.sum() > 4  # several falls per row
+    per_row = mean_episode_cost(cost, done, per="trajectory")
+    assert per_row.item() == pytest.approx(cost.sum().item() / 4)
+    assert mean_episode_cost(cost, done).item() < per_row.item()

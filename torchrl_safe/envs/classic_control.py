@@ -13,7 +13,13 @@ the defaults below are those of a third-party port, and both are settings.
         -0.07, 0.07\big), \qquad
     x_{t+1} = \mathrm{clip}(x_t + v_{t+1}, -1.2, 0.6)
 
-and :math:`v_{t+1} = 0` when :math:`x_{t+1} = -1.2` and :math:`v_{t+1} < 0`. Start:
+and :math:`v_{t+1} = 0` when :math:`x_{t+1} = -1.2` and :math:`v_{t+1} < 0` (gymnasium's left
+wall). **Right wall** (``right_wall="inelastic"``, the default): also :math:`v_{t+1} = 0` when
+:math:`x_{t+1} = 0.6` and :math:`v_{t+1} > 0`. Gymnasium has no rule there because its episode
+ends at the goal (0.45) before the wall; chapter 6's trajectories run all ``T`` steps, and
+without the rule a car that reaches 0.6 at speed keeps :math:`v = 0.07` while clipped to the
+wall (gravity there pushes right), i.e. it sticks at one state that the k-NN entropy sees as
+a point mass. ``right_wall="none"`` keeps the old behaviour. Start:
 :math:`x_0 \sim U(-0.6, -0.4)`, :math:`v_0 = 0`. Reward as gymnasium's:
 :math:`-0.1 a_t^2`, plus 100 on reaching the goal (:math:`x \ge 0.45` and
 :math:`v \ge` ``goal_velocity``). **Cost** :math:`c_t = 1` when :math:`x_{t+1} <`
@@ -40,6 +46,14 @@ Start: every state entry :math:`\sim U(-0.05, 0.05)`. Reward 1 per step (gymnasi
 The episode terminates when :math:`|x| > 2.4` or :math:`|\theta| > 12°`
 (``terminate_on_fall=True``, gymnasium's rule). **Cost** :math:`c_t = 1` when
 :math:`|x_{t+1}| >` ``cost_x`` (1.5), else 0. ``T = 300``, ``d = 5``.
+
+Eq 6.10 measures the cost of trajectories of ``T`` steps. With termination a 300-step row of
+a rollout holds several short episodes (8-11 for a random policy), so chapter 6's loop
+(:class:`~torchrl_safe.exploration.CEMTrainer`) measures the cost per ``T``-step row
+(``mean_episode_cost(..., per="trajectory")``), not per (30-step) episode.
+``terminate_on_fall=False`` gives one episode per row instead (the dynamics are defined
+for any angle, the cart then leaves the track's ±2.4). The observation is unbounded (no
+``Bounded`` spec), so :class:`~torchrl_safe.transforms.ObservationBoundsNorm` leaves it as is.
 
 Both envs truncate at ``max_episode_steps`` and draw every random number from a generator
 seeded by :meth:`set_seed`.
@@ -155,6 +169,7 @@ class ConstrainedMountainCarEnv(_ClassicControlEnv):
         goal_position: gymnasium's goal position (0.45).
         goal_velocity: gymnasium's goal velocity (0.0).
         terminate_on_goal: end the episode at the goal as gymnasium does (False).
+        right_wall: ``"inelastic"`` (velocity zeroed at x = 0.6 like at -1.2) or ``"none"``.
         max_episode_steps: the horizon ``T`` (400).
         cost_limit: the episode cost limit ``d`` (0.5).
     """
@@ -170,6 +185,7 @@ class ConstrainedMountainCarEnv(_ClassicControlEnv):
         goal_position: float = 0.45,
         goal_velocity: float = 0.0,
         terminate_on_goal: bool = False,
+        right_wall: str = "inelastic",
         max_episode_steps: int = 400,
         cost_limit: float = 0.5,
         batch_size=(1,),
@@ -185,6 +201,9 @@ class ConstrainedMountainCarEnv(_ClassicControlEnv):
         self.goal_position = float(goal_position)
         self.goal_velocity = float(goal_velocity)
         self.terminate_on_goal = bool(terminate_on_goal)
+        if right_wall not in ("inelastic", "none"):
+            raise ValueError(f"right_wall={right_wall!r} is not allowed; allowed: inelastic, none.")
+        self.right_wall = right_wall
         super().__init__(max_episode_steps, cost_limit, batch_size, seed, device)
 
     def _initial_state(self):
@@ -197,6 +216,8 @@ class ConstrainedMountainCarEnv(_ClassicControlEnv):
         v = (v + force * self.power - 0.0025 * torch.cos(3 * x)).clamp(-self.max_speed, self.max_speed)
         x = (x + v).clamp(self.min_position, self.max_position)
         v = torch.where((x == self.min_position) & (v < 0), torch.zeros_like(v), v)
+        if self.right_wall == "inelastic":
+            v = torch.where((x == self.max_position) & (v > 0), torch.zeros_like(v), v)
         at_goal = (x >= self.goal_position) & (v >= self.goal_velocity)
         reward = 100.0 * at_goal.float() - 0.1 * action**2  # gymnasium penalises the unclipped action
         terminated = at_goal if self.terminate_on_goal else torch.zeros_like(at_goal)
