@@ -1,5 +1,6 @@
-"""Transforms: cost tracking and adapters, safety mapping, displacement and k-NN rewards."""
+"""Transforms: input normalisation from bounds, cost tracking and adapters, safety mapping, displacement and k-NN rewards."""
 
+from torchrl_safe.transforms.bounds_norm import ObservationBoundsNorm
 from torchrl_safe.transforms.cost_adapter import SafetyGymnasiumCostAdapter
 from torchrl_safe.transforms.displacement_reward import DisplacementReward
 from torchrl_safe.transforms.episode_cost import EpisodeCost
@@ -12,6 +13,7 @@ __all__ = [
     "DisplacementReward",
     "EpisodeCost",
     "KNNIntrinsicReward",
+    "ObservationBoundsNorm",
     "RewardFree",
     "SafetyGymnasiumCostAdapter",
     "SafetyMapping",
