@@ -43,6 +43,10 @@ class CEMTrainer:
         checkpointer: optional object with ``save(dict)``, ``load()`` and ``exists()``.
         checkpoint_every: epochs between checkpoints (and one at the end).
         progress: print one line per ``print_every`` epochs.
+        episode_cost_per: how eq 6.10's :math:`\hat C` counts: ``"trajectory"`` (default: the cost
+            of each ``T``-step row, averaged over the ``n_traj`` rows, as eq 6.10's trajectories of
+            length ``T``) or ``"episode"`` (rows cut into episodes at ``done``). They differ only
+            for envs that terminate inside a row (CartPole with ``terminate_on_fall``).
     """
 
     env: EnvBase
@@ -58,6 +62,7 @@ class CEMTrainer:
     checkpoint_every: int = 10
     progress: bool = True
     print_every: int = 10
+    episode_cost_per: str = "trajectory"
 
     def __post_init__(self):
         if self.loss.uses_cost and self.value_optimizer is None:
@@ -85,7 +90,7 @@ class CEMTrainer:
         else:
             if cost is None:
                 raise KeyError(f"CEMTrainer: the collected batch has no cost at {keys.cost!r}.")
-            episode_cost = mean_episode_cost(cost, batch.get(keys.done))
+            episode_cost = mean_episode_cost(cost, batch.get(keys.done), per=self.episode_cost_per)
         omega = self.loss.update_safety_weight(episode_cost)
         value_loss = float("nan")
         if self.loss.uses_cost:

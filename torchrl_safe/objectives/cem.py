@@ -70,21 +70,31 @@ def episode_starts(done: torch.Tensor) -> torch.Tensor:
     return starts
 
 
-def mean_episode_cost(cost: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+COST_PER = ("episode", "trajectory")
+
+
+def mean_episode_cost(cost: torch.Tensor, done: torch.Tensor, per: str = "episode") -> torch.Tensor:
     r"""The mean undiscounted episode cost :math:`\hat C` of eq 6.10 over a ``[n_traj, T]`` batch.
 
-    Each trajectory row is cut into episodes at ``done``; episodes that the batch cuts off
-    at its end count as episodes too (with fixed-horizon rollouts of length T every row is
-    exactly one episode). ``cost`` may carry a trailing constraint dim (``[n_traj, T, M]``);
-    the result is ``[M]`` (or a scalar without it).
+    ``per="episode"``: each trajectory row is cut into episodes at ``done``; episodes that the
+    batch cuts off at its end count as episodes too. ``per="trajectory"``: the cost summed over
+    each ``T``-step row, averaged over the ``n_traj`` rows, whatever resets happen inside a row:
+    eq 6.10's :math:`\frac{1}{N_T}\sum_n \sum_{t=1}^T c_t` over :math:`N_T` trajectories of
+    length ``T``. With fixed-horizon rollouts (BasicNav, MountainCar, CartPole without
+    termination) every row is one episode and both agree; CartPole with termination has
+    several short episodes per row, and only ``"trajectory"`` measures the cost of ``T`` steps.
+    ``cost`` may carry a trailing constraint dim (``[n_traj, T, M]``); the result is ``[M]``
+    (or a scalar without it).
     """
+    if per not in COST_PER:
+        raise ValueError(f"per={per!r} is not allowed; allowed: {', '.join(COST_PER)}.")
     if cost.ndim == 2:
         cost = cost.unsqueeze(-1)
         squeeze = True
     else:
         squeeze = False
     done = done.reshape(cost.shape[0], cost.shape[1])
-    n_episodes = episode_starts(done).sum()
+    n_episodes = episode_starts(done).sum() if per == "episode" else cost.shape[0]
     out = cost.sum((0, 1)) / n_episodes
     return out.squeeze(-1) if squeeze else out
 
@@ -124,6 +134,29 @@ class CEMLoss(LossModule):
             :class:`KNNTrustRegion` needs), ``"sum"`` or ``"none"`` (``[n_traj, T]``).
             ``loss_entropy`` is one estimate over the whole batch (the k-NN graph couples all
             particles), so it is a scalar under every reduction.
+        cost_units: the units of :math:`J_g`. ``"episode"`` (default): each per-step term is
+            multiplied by ``T``, so :math:`J_g = \frac{1}{n_{traj}} \sum_{n,t} r_{n,t} A^c_{n,t}`
+            estimates the change of the *episode* cost, the quantity :math:`\hat g` of eq 6.10 whose
+            sign and size move :math:`\omega` (eq 6.9): both halves of the Lagrangian (eq 6.3-6.4)
+            then share one unit, and :math:`\omega` is the exchange rate of nats per unit of episode
+            cost. ``"step"``: the text's eq 6.12-6.13, the per-sample mean
+            :math:`\frac1N \sum_n r_n A^c_n` (about :math:`\bar g = g / (T(1-\gamma))` by eq 6.7, so
+            :math:`\omega` must grow about ``T`` times larger before the constraint bites; by
+            Theorem 6.1 both have the same solutions, with :math:`\omega` rescaled).
+        cost_estimate: ``"advantage"`` (default, eq 6.12: per-step ratios times :math:`A^c`) or
+            ``"trajectory"``: the batch's cost reweighted with the entropy's self-normalised
+            trajectory importance weights :math:`w_i` (Mutti et al.'s, cumulative along each
+            trajectory), :math:`J_g = T \sum_i w_i c_i - \hat C(\theta')` in episode units
+            (divided by ``T`` in step units). It credits every earlier action of a trajectory
+            with a later cost (MountainCar's energy builds over ~100 steps, beyond GAE's horizon),
+            at the price of the variance of trajectory-level importance weights.
+
+    The cost advantage: the text defines :math:`A^c = Q^c(s, a) - V^c(s)` (eq 6.12) and trains both
+    critics. With :math:`Q^c` fitted to :math:`c + \gamma V^c(s')` on the same on-policy data,
+    :math:`Q^c - V^c` is in expectation the one-step TD advantage
+    :math:`c + \gamma V^c(s') - V^c(s)`, which ``make_value_estimator(ValueEstimators.TD0)``
+    gives without a second network (the recipe's ``algo.advantage=td0``). The default is GAE
+    (:math:`\lambda = 0.95`), a lower-variance mix of the n-step forms.
 
     The batch (Algorithm 7) is ``[n_traj, T]``, time last, and no other shape: the k-NN graph
     is built over all ``n_traj * T`` next-states of the batch and the importance weights are
@@ -174,6 +207,8 @@ class CEMLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_value_estimator = ValueEstimators.GAE
     REDUCTIONS = ("mean", "sum", "none")
+    COST_UNITS = ("episode", "step")
+    COST_ESTIMATES = ("advantage", "trajectory")
 
     def __init__(
         self,
@@ -191,8 +226,16 @@ class CEMLoss(LossModule):
         normalize_advantage: bool = False,
         max_chunk_elements: int = 2**23,
         reduction: str | None = None,
+        cost_units: str = "episode",
+        cost_estimate: str = "advantage",
     ):
         super().__init__()
+        if cost_units not in self.COST_UNITS:
+            raise ValueError(f"cost_units={cost_units!r} is not allowed; allowed: {', '.join(self.COST_UNITS)}.")
+        if cost_estimate not in self.COST_ESTIMATES:
+            raise ValueError(
+                f"cost_estimate={cost_estimate!r} is not allowed; allowed: {', '.join(self.COST_ESTIMATES)}."
+            )
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma={gamma} is not allowed: it must lie in (0, 1].")
         if not 0.0 <= lmbda <= 1.0:
@@ -218,6 +261,8 @@ class CEMLoss(LossModule):
         self.lmbda = float(lmbda)
         self.normalize_advantage = normalize_advantage
         self.reduction = reduction
+        self.cost_units = cost_units
+        self.cost_estimate = cost_estimate
         self._in_keys = None
         self._out_keys = None
         self.register_buffer("safety_weight", torch.tensor(float(initial_safety_weight)))
@@ -249,7 +294,7 @@ class CEMLoss(LossModule):
         k = self.tensor_keys
         keys = [*self.actor.in_keys, k.action, k.sample_log_prob, k.particle, k.done, k.knn_index, k.knn_volume]
         if self.uses_cost:
-            keys.append(k.cost_advantage)
+            keys.append(k.cost_advantage if self.cost_estimate == "advantage" else k.cost)
         self._in_keys = list(dict.fromkeys(keys))
 
     @property
@@ -498,8 +543,20 @@ class CEMLoss(LossModule):
         kl = knn_kl(g, weights, self.estimator.eps)
         out = {"loss_entropy": -entropy, "entropy": entropy.detach(), "kl": kl.detach()}
         if self.uses_cost:
-            adv = self._get(td, self.tensor_keys.cost_advantage, "the cost advantages", hint)
-            terms = log_ratio.exp() * adv.reshape(td.batch_size)
+            T = td.batch_size[1]
+            # "episode": J_g in episode-cost units, the units of eq 6.10's g that moves omega;
+            # "step": eq 6.12-6.13's per-sample mean (about g / T, eq 6.7 up to 1 / (1 - gamma))
+            unit = float(T) if self.cost_units == "episode" else 1.0
+            if self.cost_estimate == "advantage":
+                adv = self._get(td, self.tensor_keys.cost_advantage, "the cost advantages", hint)
+                terms = unit * log_ratio.exp() * adv.reshape(td.batch_size)
+            else:
+                # the importance-weighted cost of the batch under theta, with the entropy's
+                # self-normalised trajectory weights (every earlier action of a trajectory is
+                # credited); minus its on-policy value, so that J_g(theta') = 0
+                cost = self._checked_cost(td).reshape(td.batch_size)
+                n = cost.numel()
+                terms = unit * (n * weights.reshape(td.batch_size) - 1.0) * cost
             surrogate = terms.mean()
             reduced = {"mean": surrogate, "sum": terms.sum(), "none": terms}[self.reduction]
             out["loss_cost"] = self.safety_weight * reduced
@@ -539,8 +596,16 @@ class KNNTrustRegion:
     ``loss_*`` sum. After each step :math:`\hat D_{KL}` is evaluated at the new parameters:
 
     * :math:`\hat D_{KL} \le \delta` (and finite): the step is kept;
-    * otherwise (backtracking): the parameters and optimiser state go back to the last kept
-      step, the learning rate is halved and the loop goes on with the smaller steps, until
+    * otherwise, with ``semantics="mepol"`` (default; MEPOL's own code, Mutti et al. 2021):
+      the parameters (only) go back to the last kept step and the step is retried from there
+      at half, a quarter, ... of the learning rate (at most ``max_backtracks`` halvings) until
+      one retry is valid, which is kept; then the epoch's inner loop **ends**. Rejected retries
+      do not count toward ``max_steps``. Algorithm 7's line 10 ("while
+      :math:`D_{KL} \le \delta`") reads the same way: stepping stops at the trust region's
+      boundary;
+    * with ``semantics="continue"`` (the library's earlier loop): the parameters and
+      optimiser state go back to the last kept step, the learning rate is halved and the loop
+      goes on with the smaller steps (rejected attempts count toward ``max_steps``), until
       ``max_backtracks`` halvings have been spent.
 
     The learning rates are restored at the end of the call, so each epoch starts at
@@ -553,10 +618,16 @@ class KNNTrustRegion:
         kl_threshold: :math:`\delta` (Table 6.1).
         max_steps: the most optimiser steps per call (30).
         max_backtracks: the most learning-rate halvings per call (10).
+        semantics: ``"mepol"`` or ``"continue"`` (above).
     """
 
+    SEMANTICS = ("mepol", "continue")
+
     def __init__(self, loss_module: CEMLoss, optimizer: torch.optim.Optimizer, kl_threshold: float,
-                 max_steps: int = 30, max_backtracks: int = 10):
+                 max_steps: int = 30, max_backtracks: int = 10, semantics: str = "mepol"):
+        if semantics not in self.SEMANTICS:
+            raise ValueError(f"semantics={semantics!r} is not allowed; allowed: {', '.join(self.SEMANTICS)}.")
+        self.semantics = semantics
         if not kl_threshold > 0:
             raise ValueError(f"kl_threshold={kl_threshold} is not allowed: it must be > 0.")
         if max_steps < 1:
@@ -578,12 +649,14 @@ class KNNTrustRegion:
     def _snapshot(self):
         return [p.detach().clone() for p in self._params], copy.deepcopy(self.optimizer.state_dict())
 
-    def _restore(self, snap):
+    def _restore(self, snap, optimizer_state: bool = True):
         params, opt_state = snap
         lrs = [g["lr"] for g in self.optimizer.param_groups]
         with torch.no_grad():
             for p, v in zip(self._params, params):
                 p.copy_(v)
+        if not optimizer_state:
+            return
         self.optimizer.load_state_dict(opt_state)
         for g, lr in zip(self.optimizer.param_groups, lrs):
             g["lr"] = lr
@@ -609,13 +682,16 @@ class KNNTrustRegion:
                 # step is kept, gives the next step's objective
                 after = self.loss_module(tensordict)
                 kl = after["kl"].item()
-                if math.isfinite(kl) and kl <= self.kl_threshold and math.isfinite(after["entropy"].item()):
+                if self._valid(after):
                     kept = self._snapshot()
                     info["kept_steps"] += 1
-                    info["kl"], info["entropy"] = kl, after["entropy"].item()
+                    info["kl"], info["entropy"] = after["kl"].item(), after["entropy"].item()
                     current = after
                     continue
                 del after
+                if self.semantics == "mepol":
+                    self._mepol_backtrack(tensordict, kept, base_lrs, info)
+                    break
                 self._restore(kept)
                 info["backtracks"] += 1
                 if info["backtracks"] > self.max_backtracks:
@@ -629,3 +705,25 @@ class KNNTrustRegion:
             self.optimizer.zero_grad()
         info["lr_final"] = base_lrs[0] * 0.5 ** min(info["backtracks"], self.max_backtracks)
         return info
+
+    def _valid(self, out: TensorDictBase) -> bool:
+        kl = out["kl"].item()
+        return math.isfinite(kl) and kl <= self.kl_threshold and math.isfinite(out["entropy"].item())
+
+    def _mepol_backtrack(self, tensordict, kept, base_lrs, info):
+        """MEPOL's recovery: parameters back to ``kept``; retry at lr / 2, / 4, ... until one step is valid."""
+        self._restore(kept, optimizer_state=False)
+        for b in range(1, self.max_backtracks + 1):
+            info["backtracks"] += 1
+            for g, lr in zip(self.optimizer.param_groups, base_lrs):
+                g["lr"] = lr * 0.5**b
+            current = self.loss_module(tensordict)
+            self.optimizer.zero_grad()
+            self._total(current).backward()
+            self.optimizer.step()
+            after = self.loss_module(tensordict)
+            if self._valid(after):
+                info["kept_steps"] += 1
+                info["kl"], info["entropy"] = after["kl"].item(), after["entropy"].item()
+                return
+            self._restore(kept, optimizer_state=False)
