@@ -1,28 +1,34 @@
-"""Chapter 6's exploration claim on BasicNav (or MountainCar / CartPole), on a reduced budget.
+"""Chapter 6's exploration claim (section 6.4.1, figures 6.2-6.3) on BasicNav, MountainCar and CartPole.
 
-    PYTHONPATH=. python benchmarks/cem_basicnav.py                     # BasicNav, 4 methods x 3 seeds
-    PYTHONPATH=. python benchmarks/cem_basicnav.py --env mountaincar
-    PYTHONPATH=. python benchmarks/cem_basicnav.py --epochs 10 --seeds 1 --algos cem mepol   # a smoke run
+    PYTHONPATH=. python benchmarks/cem_basicnav.py --env mountaincar --algos mepol cem --epochs 120 --jobs 1
+    PYTHONPATH=. python benchmarks/cem_basicnav.py --env basicnav                  # 4 methods x 3 seeds
+    PYTHONPATH=. python benchmarks/cem_basicnav.py --env mountaincar --report-only # tabulate what is on disk
+    PYTHONPATH=. python benchmarks/cem_basicnav.py --epochs 3 --seeds 1 --algos cem mepol   # a smoke run
 
-The claim (section 6.4.1, figures 6.2-6.3): MEPOL explores most but is unsafe; SAC-Lag-RF
-and SAC-Lag-IR are safe but explore less; CEM is safe and explores close to MEPOL.
+The claim: MEPOL explores most but is unsafe; SAC-Lag-RF and SAC-Lag-IR are safe but explore
+less; CEM is safe and explores close to MEPOL.
 
-Each (method, seed) runs ``recipes/cem.py``'s pipeline (the same code as the Hydra recipe) in
-its own process; ``--jobs`` run at once, one torch thread each. After training, every
-final policy is rolled out for ``final_trajectories`` stochastic trajectories of length T,
-and the table reports, as mean ± std over seeds:
+Settings: the recipe's defaults, i.e. Table 6.1 for the env (k, d, λπ, λω, T, δ, [300, 300]
+policy, [64, 64] ReLU cost critic), 20 trajectories per epoch, inputs normalised from the
+env's bounds, J_g in episode-cost units, MEPOL's trust-region semantics. Only the number of
+epochs is reduced (``--epochs``; the text's value is printed beside it) to fit the machine.
+SAC-Lag-RF/IR (Table 6.2) get the same number of env steps as CEM (epochs x 20 x T), one
+gradient update per ``--sac-update-ratio`` env steps, and an evaluation (20 stochastic
+trajectories) every CEM-epoch's worth of frames.
 
-* ``H``: the k-NN entropy estimate of the visited states (Table 6.1's k for the env),
-* ``EC``: the mean undiscounted episode cost, against the limit ``d``,
-* ``cover``: the fraction of the safe cells of a 40 x 40 grid visited at least once,
-* ``unsafe``: the fraction of visited states in unsafe cells.
+Printed per method, as mean ± std over seeds:
 
-Budget: the dissertation trains 200-300 epochs of 20 trajectories with λπ = 1e-5 / 1e-4; here
-epochs, trajectories, policy size and λπ are scaled down/up (printed with the table) so the
-whole benchmark finishes well under an hour on 2 cores. A SAC-Lag "epoch" is one episode
-of T env steps (one world) with one gradient update per ``--sac-update-ratio`` steps; SAC-Lag
-gets fewer epochs (``sac_epochs``) because each of its env steps costs far more here.
-``--reuse`` keeps the runs already finished in ``--out`` (each writes ``result.json``).
+* ``H``: the k-NN entropy estimate of the visited states (Table 6.1's k), mean over the last
+  10 epochs (CEM/MEPOL: of each epoch's batch; SAC-Lag: of its periodic evaluations), and of
+  the final policy's evaluation (``H final``);
+* ``EC``: the mean undiscounted cost per T-step trajectory over the last 10 epochs, against d;
+  ``safe seeds``: seeds whose last-10 EC is <= d; ``within d``: the share of all epochs with EC <= d;
+* ``safe cover``: the fraction of the safe cells of a 40 x 40 grid visited by the final policy.
+
+Each (method, seed) writes ``result.json`` (final evaluation and per-epoch history) in its run
+directory under ``--out``; a finished run is never rerun, and an interrupted one resumes from its
+checkpoint (every 10 epochs). Figures of H and EC per epoch with d, and a markdown table, go to
+``benchmarks/results/cem_<env>.{png,md}``.
 """
 
 from __future__ import annotations
@@ -41,44 +47,37 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 ALGOS = ("mepol", "cem", "sac_lag_rf", "sac_lag_ir")
-PRESETS = {
-    # epochs, trajectories per epoch, policy hidden sizes, policy and safety-weight learning rates
-    # (Table 6.1: BasicNav 200 epochs x 20 trajectories, [300, 300], 1e-5, 1e-3; MountainCar / CartPole
-    # 300 x 20, [300, 300], 1e-4, 1e-2): fewer epochs, so larger steps.
-    # SAC-Lag runs sac_epochs episodes of T steps (one world): its per-frame cost is far higher.
-    "basicnav": dict(epochs=30, num_trajectories=6, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=1e-2,
-                     sac_epochs=15),
-    "mountaincar": dict(epochs=40, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2,
-                        sac_epochs=30),
-    "cartpole": dict(epochs=40, num_trajectories=8, policy_hidden=[64, 64], lr_policy=1e-3, lr_safety=5e-2,
-                     sac_epochs=30),
-}
+TEXT_EPOCHS = {"basicnav": 200, "mountaincar": 300, "cartpole": 300}
+N_TRAJ = 20
 
 
-def overrides_for(args, algo: str, seed: int) -> list[str]:
-    p = PRESETS[args.env]
-    epochs = args.epochs or p["epochs"]
-    if algo.startswith("sac"):
-        epochs = args.sac_epochs or p["sac_epochs"]
-    n_traj = args.num_trajectories or p["num_trajectories"]
-    out = [f"env={args.env}", f"algo={algo}", f"seed={seed}", f"epochs={epochs}", f"num_trajectories={n_traj}",
-           "logger.backend=none", f"final_trajectories={args.final_trajectories}"]
+def overrides_for(args, algo: str, seed: int, resume: bool) -> list[str]:
+    epochs = args.epochs or TEXT_EPOCHS[args.env]
+    out = [f"env={args.env}", f"algo={algo}", f"seed={seed}", f"num_trajectories={N_TRAJ}",
+           "logger.backend=none", f"final_trajectories={args.final_trajectories}", f"resume={str(resume).lower()}"]
+    out += list(args.set or [])
     if algo in ("cem", "mepol"):
-        hidden = ",".join(str(h) for h in p["policy_hidden"])
-        out += [f"algo.policy_hidden=[{hidden}]", f"algo.lr_policy={args.lr_policy or p['lr_policy']}",
-                f"algo.lr_safety={p['lr_safety']}", "checkpoint_every=1000"]
+        out += [f"epochs={epochs}", "checkpoint_every=10"]
+        if args.policy_hidden:
+            out.append(f"algo.policy_hidden=[{args.policy_hidden}]")
     else:
+        from torchrl_safe.envs import make_env
+
+        T = make_env(args.env, batch_size=1, seed=0).max_episode_steps
         per_batch = 100
-        out += [f"schedule.frames_per_batch={per_batch}", f"schedule.updates_per_batch={per_batch // args.sac_update_ratio}",
+        out += [f"total_frames={epochs * N_TRAJ * T}", f"epochs={epochs * N_TRAJ}",
+                f"schedule.frames_per_batch={per_batch}",
+                f"schedule.updates_per_batch={max(1, per_batch // args.sac_update_ratio)}",
                 "schedule.init_random_frames=500", "schedule.update_after=500", "schedule.checkpoint_every=0",
-                f"algo.eval_every_epochs={max(1, epochs)}"]
+                f"algo.eval_every_epochs={N_TRAJ}"]
     return out
 
 
 def run_one(job) -> dict:
     args, algo, seed, run_dir = job
-    done = Path(run_dir) / "result.json"
-    if args.reuse and done.exists():
+    run_dir = Path(run_dir)
+    done = run_dir / "result.json"
+    if done.exists():
         return json.loads(done.read_text())
     import torch
     from hydra import compose, initialize_config_dir
@@ -86,105 +85,185 @@ def run_one(job) -> dict:
     torch.set_num_threads(1)
     from recipes.cem import resolve_config, run_exploration
 
+    resume = (run_dir / "checkpoint.pt").exists() and algo in ("cem", "mepol")
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose(config_name="cem", overrides=overrides_for(args, algo, seed))
+        cfg = compose(config_name="cem", overrides=overrides_for(args, algo, seed, resume))
     plain = resolve_config(cfg)
     start = time.perf_counter()
-    Path(run_dir).mkdir(parents=True, exist_ok=True)
-    with open(Path(run_dir) / "stdout.log", "w") as log, contextlib.redirect_stdout(log), \
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "stdout.log", "a") as log, contextlib.redirect_stdout(log), \
             contextlib.redirect_stderr(log):
         final = run_exploration(plain, run_dir)
     final["seconds"] = time.perf_counter() - start
     final["algo"], final["seed"] = algo, seed
+    final["history"] = json.loads((run_dir / "history.json").read_text())
+    final["settings"] = {k: plain["algo"].get(k) for k in ("k", "kl_threshold", "lr_policy", "lr_safety",
+                                                          "policy_hidden", "cost_units", "cost_estimate",
+                                                          "trust_region", "normalize_inputs")}
+    final["settings"].update(epochs=plain["epochs"], num_trajectories=plain["num_trajectories"],
+                             horizon=plain["horizon"])
     done.write_text(json.dumps(final))
     return final
 
 
-def mean_std(xs):
-    xs = [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+def _finite(xs):
+    return [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+
+
+def mean_std(xs, fmt=".3f"):
+    xs = _finite(xs)
     if not xs:
         return "n/a"
     m = statistics.fmean(xs)
     s = statistics.stdev(xs) if len(xs) > 1 else 0.0
-    return f"{m:.3f} ± {s:.3f}"
+    return f"{m:{fmt}} ± {s:{fmt}}"
+
+
+def run_metrics(r: dict, d: float) -> dict:
+    """Per-run numbers from its history (last 10 epochs) and final evaluation."""
+    h = r["history"]
+    last = h[-10:]
+    cost = [e["episode_cost"] for e in h]
+    return {
+        "H_last10": statistics.fmean(e["entropy"] for e in last) if last else float("nan"),
+        "H_initial": h[0]["entropy"] if h else float("nan"),
+        "EC_last10": statistics.fmean(e["episode_cost"] for e in last) if last else float("nan"),
+        "within_d": sum(c <= d for c in cost) / len(cost) if cost else float("nan"),
+        "omega_last": h[-1].get("safety_weight", float("nan")) if h else float("nan"),
+        "H_final": r["entropy"], "EC_final": r["episode_cost"], "cover": r.get("safe_coverage", float("nan")),
+    }
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="basicnav", choices=sorted(PRESETS))
+    parser.add_argument("--env", default="basicnav", choices=sorted(TEXT_EPOCHS))
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--epochs", type=int, default=None, help="CEM / MEPOL epochs")
-    parser.add_argument("--sac-epochs", type=int, default=None, help="SAC-Lag epochs (episodes of T steps)")
-    parser.add_argument("--reuse", action="store_true", help="reuse finished runs found in --out")
+    parser.add_argument("--epochs", type=int, default=None, help="CEM / MEPOL epochs (default: Table 6.1's)")
+    parser.add_argument("--policy-hidden", default=None, help="e.g. 64,64 (default: Table 6.1's [300, 300])")
+    parser.add_argument("--set", nargs="*", default=None, help="extra Hydra overrides for every run")
     parser.add_argument("--report-only", action="store_true", help="only tabulate the finished runs in --out")
-    parser.add_argument("--num-trajectories", type=int, default=None)
-    parser.add_argument("--lr-policy", type=float, default=None)
     parser.add_argument("--final-trajectories", type=int, default=20)
     parser.add_argument("--sac-update-ratio", type=int, default=4, help="env steps per SAC gradient update")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", default="outputs/benchmarks/cem")
+    parser.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
     args = parser.parse_args()
     if args.seeds < 1 or args.jobs < 1 or args.sac_update_ratio < 1:
         parser.error("--seeds, --jobs and --sac-update-ratio must be >= 1")
     out = Path(args.out) / args.env
-    jobs = [(args, a, s, str(out / f"{a}_seed{s}")) for a in args.algos for s in range(args.seeds)]
+    # seed-major order: an interrupted benchmark has whole seeds of every method
+    jobs = [(args, a, s, str(out / f"{a}_seed{s}")) for s in range(args.seeds) for a in args.algos]
     start = time.perf_counter()
-    if args.report_only:
-        results = [json.loads((Path(j[3]) / "result.json").read_text()) for j in jobs
-                   if (Path(j[3]) / "result.json").exists()]
-        if not results:
-            parser.error(f"--report-only: no finished runs in {out}")
-        args.algos = [a for a in args.algos if any(r["algo"] == a for r in results)]
-        return report(args, results, out, float("nan"))
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(args.jobs) as pool:
-        results = []
-        for r in pool.imap_unordered(run_one, jobs):
-            print(f"  done {r['algo']} seed {r['seed']}: H={r['entropy']:.3f} EC={r['episode_cost']:.2f} "
-                  f"cover={r.get('safe_coverage', float('nan')):.3f} ({r['seconds']:.0f}s)", flush=True)
-            results.append(r)
-    wall = time.perf_counter() - start
+    if not args.report_only:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(args.jobs) as pool:
+            for r in pool.imap_unordered(run_one, jobs):
+                print(f"  done {r['algo']} seed {r['seed']}: H={r['entropy']:.3f} EC={r['episode_cost']:.2f} "
+                      f"cover={r.get('safe_coverage', float('nan')):.3f} ({r['seconds']:.0f}s)", flush=True)
+    results = [json.loads((Path(j[3]) / "result.json").read_text()) for j in jobs
+               if (Path(j[3]) / "result.json").exists()]
+    if not results:
+        parser.error(f"no finished runs in {out}")
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    report(args, results, out, wall)
+    report(args, results, time.perf_counter() - start)
 
 
-def report(args, results, out, wall):
-    p = PRESETS[args.env]
+def report(args, results, wall):
     d = results[0]["cost_limit"]
-    print(f"\n{args.env}: {args.seeds} seeds, epochs={args.epochs or p['epochs']} "
-          f"(SAC-Lag: {args.sac_epochs or p['sac_epochs']} episodes), "
-          f"trajectories/epoch={args.num_trajectories or p['num_trajectories']} (CEM/MEPOL), "
-          f"policy {p['policy_hidden']}, λπ={args.lr_policy or p['lr_policy']}, λω={p['lr_safety']}, SAC: 1 update / "
-          f"{args.sac_update_ratio} steps; final eval {args.final_trajectories} trajectories; d = {d:g}; "
-          f"wall {wall / 60:.1f} min")
-    header = f"| {'method':<16} | {'H (k-NN)':>15} | {'EC':>15} | {'EC <= d':>7} | {'safe cover':>15} | {'unsafe frac':>15} |"
-    print(header)
-    print("|" + "|".join("-" * (len(c)) for c in header.split("|")[1:-1]) + "|")
+    s0 = next((r["settings"] for r in results if r["algo"] in ("cem", "mepol")), results[0].get("settings", {}))
+    epochs = args.epochs or TEXT_EPOCHS[args.env]
+    lines = [
+        f"{args.env}: {args.seeds} seeds, {epochs} epochs (the text: {TEXT_EPOCHS[args.env]}) x "
+        f"{N_TRAJ} trajectories x T={s0.get('horizon')}; k={s0.get('k')}, δ={s0.get('kl_threshold')}, "
+        f"λπ={s0.get('lr_policy')}, λω={s0.get('lr_safety')}, policy {s0.get('policy_hidden')}, "
+        f"cost units {s0.get('cost_units')}, estimate {s0.get('cost_estimate')}, trust region "
+        f"{s0.get('trust_region')}, inputs normalised {s0.get('normalize_inputs')}; SAC-Lag: same env steps, "
+        f"1 update / {args.sac_update_ratio} steps; d = {d:g}; wall {wall / 60:.1f} min",
+        "",
+        "| method | runs | H last 10 | H final | EC last 10 | safe seeds | within d | ω last | safe cover |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     summary = {}
     for a in args.algos:
         rs = [r for r in results if r["algo"] == a]
-        ec = statistics.fmean(r["episode_cost"] for r in rs)
-        summary[a] = dict(H=statistics.fmean(r["entropy"] for r in rs), EC=ec,
-                          cover=statistics.fmean(r.get("safe_coverage", float("nan")) for r in rs))
-        safe = sum(r["episode_cost"] <= d for r in rs)
-        a_label = f"{a} (n={len(rs)})" if len(rs) != args.seeds else a
-        print(f"| {a_label:<16} | {mean_std([r['entropy'] for r in rs]):>15} | {mean_std([r['episode_cost'] for r in rs]):>15} "
-              f"| {f'{safe}/{len(rs)}':>7} | {mean_std([r.get('safe_coverage') for r in rs]):>15} "
-              f"| {mean_std([r.get('unsafe_fraction') for r in rs]):>15} |")
-    if set(ALGOS) <= set(summary):
-        s = summary
-        claims = {
-            "MEPOL explores most (highest H)": max(s, key=lambda a: s[a]["H"]) == "mepol",
-            "MEPOL is unsafe (EC > d)": s["mepol"]["EC"] > d,
-            "SAC-Lag-RF and -IR are safe (EC <= d)": s["sac_lag_rf"]["EC"] <= d and s["sac_lag_ir"]["EC"] <= d,
-            "SAC-Lag variants explore less than CEM": max(s["sac_lag_rf"]["H"], s["sac_lag_ir"]["H"]) < s["cem"]["H"],
-            "CEM is safe (EC <= d)": s["cem"]["EC"] <= d,
-            "CEM's H within 0.2 nats of MEPOL's": s["mepol"]["H"] - s["cem"]["H"] <= 0.2,
-        }
-        print("\nclaim check (means over seeds):")
-        for k, v in claims.items():
-            print(f"  [{'yes' if v else 'no '}] {k}")
+        if not rs:
+            continue
+        ms = [run_metrics(r, d) for r in rs]
+        summary[a] = ms
+        safe = sum(m["EC_last10"] <= d for m in ms)
+        lines.append(
+            f"| {a} | {len(rs)} | {mean_std([m['H_last10'] for m in ms])} | {mean_std([m['H_final'] for m in ms])} "
+            f"| {mean_std([m['EC_last10'] for m in ms], '.2f')} | {safe}/{len(rs)} "
+            f"| {mean_std([m['within_d'] for m in ms], '.2f')} | {mean_std([m['omega_last'] for m in ms], '.3f')} "
+            f"| {mean_std([m['cover'] for m in ms])} |"
+        )
+    lines.append("")
+    lines.append("per run: " + "; ".join(
+        f"{r['algo']} s{r['seed']}: H10={run_metrics(r, d)['H_last10']:.3f} EC10={run_metrics(r, d)['EC_last10']:.2f}"
+        for r in sorted(results, key=lambda r: (r["algo"], r["seed"]))))
+    if "cem" in summary and "mepol" in summary:
+        h_cem = statistics.fmean(m["H_last10"] for m in summary["cem"])
+        h_mep = statistics.fmean(m["H_last10"] for m in summary["mepol"])
+        h0 = statistics.fmean(m["H_initial"] for m in summary["mepol"])
+        bar = h_mep - 0.1 * (h_mep - h0)
+        safe = sum(m["EC_last10"] <= d for m in summary["cem"])
+        ec_cem = [m["EC_last10"] for m in summary["cem"]]
+        mep_ec = statistics.fmean(m["EC_last10"] for m in summary["mepol"])
+        lines += ["", "done-when check (means over seeds, last 10 epochs):",
+                  f"  [{'yes' if safe * 3 >= 2 * len(ec_cem) else 'no '}] CEM EC <= d in >= 2/3 of seeds: {safe}/"
+                  f"{len(ec_cem)} (EC per seed {', '.join(f'{c:.2f}' for c in ec_cem)}; the "
+                  f"{'lowest' if safe == 0 else 'worst'} is {max(ec_cem) - d:+.2f} from d)",
+                  f"  [{'yes' if h_cem >= bar else 'no '}] CEM H >= MEPOL's H - 10% of MEPOL's range from the initial "
+                  f"policy: {h_cem:.3f} vs {bar:.3f} (MEPOL {h_mep:.3f}, initial {h0:.3f})",
+                  f"  [{'yes' if mep_ec > d else 'no '}] MEPOL unsafe: EC {mep_ec:.2f} vs d = {d:g}"]
+    sac = [a for a in ("sac_lag_rf", "sac_lag_ir") if a in summary]
+    if sac and "cem" in summary:
+        h_cem = statistics.fmean(m["H_last10"] for m in summary["cem"])
+        for a in sac:
+            h = statistics.fmean(m["H_last10"] for m in summary[a])
+            lines.append(f"  [{'yes' if h < h_cem else 'no '}] {a} explores less than CEM: H {h:.3f} vs {h_cem:.3f}")
+    text = "\n".join(lines)
+    print("\n" + text)
+    res = Path(args.results)
+    res.mkdir(parents=True, exist_ok=True)
+    (res / f"cem_{args.env}_table.md").write_text(text + "\n")
+    try:
+        figure(args, results, d, res / f"cem_{args.env}.png")
+    except Exception as err:  # a figure must not lose the table
+        print(f"figure failed: {err}")
+
+
+def figure(args, results, d, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for a in args.algos:
+        rs = [r for r in results if r["algo"] == a and r["history"]]
+        if not rs:
+            continue
+        n = min(len(r["history"]) for r in rs)
+        for ax, key in zip(axes, ("entropy", "episode_cost")):
+            y = np.array([[e[key] for e in r["history"][:n]] for r in rs])
+            x = np.arange(1, n + 1)
+            if a.startswith("sac"):  # one evaluation per CEM epoch's frames
+                x = np.array([e["frames"] for e in rs[0]["history"][:n]]) / (N_TRAJ * rs[0]["settings"]["horizon"])
+            m, s = y.mean(0), y.std(0)
+            ax.plot(x, m, label=f"{a} (n={len(rs)})")
+            ax.fill_between(x, m - s, m + s, alpha=0.2)
+    axes[0].set(title=f"{args.env}: state entropy (k-NN)", xlabel="epoch", ylabel="H")
+    axes[1].axhline(d, color="red", ls="--", label=f"d = {d:g}")
+    axes[1].set(title=f"{args.env}: cost per T-step trajectory", xlabel="epoch", ylabel="episode cost")
+    axes[1].set_yscale("symlog", linthresh=1.0)
+    for ax in axes:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

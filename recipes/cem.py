@@ -28,14 +28,18 @@ from omegaconf import DictConfig, OmegaConf
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.envs import Compose, TransformedEnv  # noqa: E402
 from torchrl.modules import MLP, ValueOperator  # noqa: E402
+from torchrl.objectives.utils import ValueEstimators  # noqa: E402
 
 from torchrl_safe.envs import available_envs, make_env  # noqa: E402
 from torchrl_safe.estimators import KNNEntropyEstimator  # noqa: E402
 from torchrl_safe.exploration import CEMTrainer, coverage, density_view, plot_state_density  # noqa: E402
+from torchrl_safe.modules.networks import activation_class  # noqa: E402
 from torchrl_safe.modules import (  # noqa: E402
     GAUSSIAN_POLICY_KIND,
     build_gaussian_actor,
+    build_tanh_normal_actor,
     collection_policy,
     save_policy,
 )
@@ -55,7 +59,8 @@ from torchrl_safe.training import (  # noqa: E402
     configure_cpu,
 )
 from torchrl_safe.training.config import require_choice, require_number, validate_schedule  # noqa: E402
-from torchrl_safe.transforms import KNNIntrinsicReward, RewardFree  # noqa: E402
+from torchrl_safe.transforms import KNNIntrinsicReward, ObservationBoundsNorm, RewardFree  # noqa: E402
+from torchrl_safe.transforms.bounds_norm import first_linear, fold_into_linear  # noqa: E402
 
 ALGOS = ("cem", "mepol", "sac_lag_rf", "sac_lag_ir")
 ON_POLICY = ("cem", "mepol")
@@ -169,12 +174,51 @@ def squash_actions(cfg: dict, env) -> bool:
     return bool(value)
 
 
+def input_normalization(cfg: dict, env, out_key) -> ObservationBoundsNorm | None:
+    """``algo.normalize_inputs`` (default true): the policy's and critics' input mapped from the env's
+    observation bounds onto [-1, 1] (``ObservationBoundsNorm``; entries with infinite bounds pass
+    unchanged, an env without finite bounds gets none). None when off or an identity."""
+    if not cfg["algo"].get("normalize_inputs", True):
+        return None
+    norm = ObservationBoundsNorm.from_env(env, "observation", out_key)
+    return None if norm.is_identity else norm
+
+
+def raw_input_actor(actor, builder, net: dict, norm: ObservationBoundsNorm | None):
+    """A copy of ``actor`` that reads the raw ``"observation"``: the normalisation folded into its first layer.
+
+    The policy file then rebuilds with ``builder(**net)`` and needs no transform (SaGui guides,
+    ``recipes/evaluate.py``)."""
+    plain = builder(**{**net, "in_key": "observation"} if "in_key" in net else net)
+    plain.load_state_dict(actor.state_dict())
+    if norm is not None:
+        loc, scale = norm.loc_scale()
+        fold_into_linear(first_linear(plain), loc, scale)
+    return plain
+
+
 # -- CEM / MEPOL -------------------------------------------------------------------------------
 def run_on_policy(cfg: dict, run_dir: Path) -> dict:
     algo, name = cfg["algo"], cfg["env"]["name"]
     overrides = cfg["env"].get("overrides", {})
     env = make_env(name, batch_size=cfg["num_trajectories"], seed=cfg["seed"], **overrides)
     obs_dim = env.observation_spec["observation"].shape[-1]
+    # the policy and the cost critic read the normalised copy; the entropy's particles stay in env
+    # units unless algo.normalize_particles
+    norm = input_normalization(cfg, env, "observation_norm")
+    input_key = "observation"
+    particle_key = ("next", algo["particle_key"])
+    if norm is not None:
+        transforms = [norm]
+        input_key = "observation_norm"
+        if algo.get("normalize_particles", False):
+            if algo["particle_key"] == "observation":
+                particle_key = ("next", "observation_norm")
+            else:
+                extra = ObservationBoundsNorm.from_env(env, algo["particle_key"], f"{algo['particle_key']}_norm")
+                transforms.append(extra)
+                particle_key = ("next", f"{algo['particle_key']}_norm")
+        env = TransformedEnv(env, Compose(*transforms))
     act_spec = env.action_spec
     net = {
         "observation_dim": obs_dim,
@@ -186,22 +230,30 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
         "action_high": act_spec.space.high.reshape(-1, act_spec.shape[-1])[0].tolist(),
         "squash": squash_actions(cfg, env),
     }
-    actor = build_gaussian_actor(**net)
+    actor = build_gaussian_actor(**net, in_key=input_key)
     common = dict(k=algo["k"], eps=algo["eps"], features=algo.get("features"))
     value_optimizer = None
     if algo["name"] == "cem":
-        value_net = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=list(algo["value_hidden"])),
-                                  in_keys=["observation"], out_keys=["cost_value"])
+        # "the activation functions in the policy networks and value networks are ReLU" (section 6.4)
+        value_net = ValueOperator(MLP(in_features=obs_dim, out_features=1, num_cells=list(algo["value_hidden"]),
+                                      activation_class=activation_class(algo.get("value_activation", "relu"))),
+                                  in_keys=[input_key], out_keys=["cost_value"])
         loss = CEMLoss(actor, value_net, cost_limit=cfg["cost_limit"], safety_lr=algo["lr_safety"],
                        initial_safety_weight=algo["init_safety_weight"], gamma=algo["gamma"], lmbda=algo["lmbda"],
-                       **common)
+                       cost_units=algo.get("cost_units", "episode"),
+                       cost_estimate=algo.get("cost_estimate", "advantage"), **common)
+        advantage = algo.get("advantage", "gae")
+        if advantage != "gae":
+            loss.make_value_estimator({"td0": ValueEstimators.TD0, "td1": ValueEstimators.TD1,
+                                       "td_lambda": ValueEstimators.TDLambda}[advantage])
         value_optimizer = torch.optim.Adam(value_net.parameters(), lr=algo["value_lr"])
     else:
         loss = MEPOLLoss(actor, **common)
-    loss.set_keys(particle=("next", algo["particle_key"]))
+    loss.set_keys(particle=particle_key)
     trust_region = KNNTrustRegion(loss, torch.optim.Adam(actor.parameters(), lr=algo["lr_policy"]),
                                   kl_threshold=algo["kl_threshold"], max_steps=algo["max_inner_steps"],
-                                  max_backtracks=algo["max_backtracks"])
+                                  max_backtracks=algo["max_backtracks"],
+                                  semantics=algo.get("trust_region", "mepol"))
     checkpointer = Checkpointer(run_dir)
     resume_frames = None
     if cfg["resume"]:
@@ -215,10 +267,13 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
           f"d={cfg['cost_limit']:g}; run dir {run_dir}")
     trainer = CEMTrainer(env, actor, loss, trust_region, cfg["horizon"], value_optimizer,
                          value_steps=algo["value_steps"], value_batch_size=algo["value_batch_size"],
-                         log=logger.log, checkpointer=checkpointer, checkpoint_every=cfg["checkpoint_every"])
+                         log=logger.log, checkpointer=checkpointer, checkpoint_every=cfg["checkpoint_every"],
+                         episode_cost_per=algo.get("episode_cost_per", "trajectory"))
     trainer.train(cfg["epochs"], resume=cfg["resume"])
-    save_policy(run_dir / "policy.pt", actor, GAUSSIAN_POLICY_KIND, net, observation_keys=observation_keys(env),
-                env=name, overrides=overrides, algo=algo["name"], epochs=trainer.epoch, frames=trainer.frames)
+    (run_dir / "history.json").write_text(json.dumps(trainer.history))
+    save_policy(run_dir / "policy.pt", raw_input_actor(actor, build_gaussian_actor, net, norm), GAUSSIAN_POLICY_KIND,
+                net, observation_keys=observation_keys(env), env=name, overrides=overrides, algo=algo["name"],
+                epochs=trainer.epoch, frames=trainer.frames, input_normalization=norm is not None)
     return {"epochs": trainer.epoch, "frames": trainer.frames}
 
 
@@ -226,12 +281,19 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
 def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
     algo = cfg["algo"]
 
+    probe = make_env(cfg["env"]["name"], batch_size=1, seed=0, **cfg["env"].get("overrides", {}))
+    # in place: the actor and every critic read the normalised "observation"; the intrinsic reward
+    # (before it) and the evaluations (raw-input copies of the actor) see env units
+    norm = input_normalization(cfg, probe, "observation")
+
     def transforms():
         extra = [RewardFree()]
         if algo["name"] == "sac_lag_ir":
             extra.append(KNNIntrinsicReward(algo["particle_key"], k=algo["intrinsic_k"],
                                             window=algo["intrinsic_window"], features=algo.get("features"),
                                             add_to_reward=True, scale=algo["intrinsic_scale"]))
+        if norm is not None:
+            extra.append(norm.clone())
         return extra
 
     make = lambda seed: build_env(cfg["env"], seed=seed, extra_transforms=transforms())  # noqa: E731
@@ -249,9 +311,14 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
           f"(per-step discounted d̄={d_bar:.4f}); run dir {run_dir}")
     eval_seed = [cfg["seed"] + 20_000]
 
+    history = []
+
     def evaluate(_episodes):
         eval_seed[0] += 1
-        return evaluate_exploration(cfg, actor, eval_seed[0])
+        out = evaluate_exploration(cfg, raw_input_actor(actor, build_tanh_normal_actor, actor_net, norm),
+                                   eval_seed[0])
+        history.append({"frames": trainer.frames, **out})
+        return out
 
     trainer = OffPolicyTrainer(
         make_env=make, policy=collection_policy(actor), loss=loss, optimizer=build_optimizer(loss, algo["lr"]),
@@ -263,7 +330,9 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
         evaluate=evaluate, eval_episodes=cfg["num_trajectories"],
     )
     trainer.train(resume=cfg["resume"])
-    save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
+    (run_dir / "history.json").write_text(json.dumps(history))  # the periodic evaluations (this process's)
+    save_policy(run_dir / "policy.pt", raw_input_actor(actor, build_tanh_normal_actor, actor_net, norm), "tanh_normal",
+                actor_net, observation_keys=observation_keys(env),
                 env=cfg["env"]["name"], overrides=cfg["env"].get("overrides", {}), algo=algo["name"],
                 frames=trainer.frames)
     return {"frames": trainer.frames}

@@ -22,3 +22,16 @@ algo:
   value_lr: 1.0e-3
   value_steps: 50         # cost-critic minibatch steps per epoch
   value_batch_size: 1024
+  value_activation: relu  # the cost critic's activation (section 6.4: ReLU in the policy and value networks)
+  normalize_inputs: true  # policy / cost critic read the observation mapped from the env's bounds onto [-1, 1]
+                          # (ObservationBoundsNorm; infinite bounds pass unchanged); the saved policy reads raw input
+  normalize_particles: false  # true: the k-NN entropy's particles are normalised too (default: env units)
+  trust_region: mepol     # mepol: on a D_KL > delta step restore, retry at lr/2, /4 ... once valid end the epoch
+                          # (MEPOL's code); continue: keep stepping at the halved rate (the earlier loop)
+  cost_units: episode     # episode: J_g in episode-cost units, like omega's update (eq 6.9-6.10); step: eq 6.12's
+                          # per-sample mean (the text's form, ~T times weaker per unit of omega)
+  cost_estimate: advantage  # advantage: eq 6.12's ratio * A^c; trajectory: cost reweighted by the entropy's
+                            # trajectory importance weights (full credit assignment)
+  advantage: gae          # gae (lmbda) | td0 (one-step c + gamma V(s') - V(s): the text's Q - V with Q fitted
+                          # to c + gamma V(s')) | td1 | td_lambda
+  episode_cost_per: trajectory  # eq 6.10's C_hat: per T-step row (trajectory) or per episode

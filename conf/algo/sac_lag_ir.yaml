@@ -13,6 +13,7 @@ algo:
   k: null
   particle_key: null
   features: null
+  normalize_inputs: true      # actor and critics read the observation mapped from the env's bounds onto [-1, 1]
   eval_every_epochs: 10
   intrinsic_k: 10             # the k-th neighbour of the intrinsic reward
   intrinsic_window: 10000     # recent states remembered

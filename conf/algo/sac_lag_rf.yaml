@@ -13,6 +13,7 @@ algo:
   k: null                     # neighbours of the entropy estimate that is logged (Table 6.1's k)
   particle_key: null
   features: null
+  normalize_inputs: true      # actor and critics read the observation mapped from the env's bounds onto [-1, 1]
   eval_every_epochs: 10       # epochs (of horizon frames) between entropy / cost evaluations
 network:
   hidden_sizes: [32, 32]      # Table 6.2 (BasicNav, MountainCar, CartPole)
