@@ -58,17 +58,22 @@ def test_on_policy_loss_kl_zero_entropy_matches_and_gradients_flow():
     assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if "weight" in n)
 
 
-def test_cost_term_and_its_gradient():
+@pytest.mark.parametrize("units", ["episode", "step"])
+def test_cost_term_and_its_gradient(units):
     _, actor, loss, td = _setup()
+    loss.cost_units = units
     opt = torch.optim.Adam(loss.cost_value_network.parameters(), lr=1e-2)
     loss.fit_cost_value(td, opt, steps=5, batch_size=64)
     loss.prepare(td)
     assert td["cost_advantage"].shape == (*td.batch_size, 1)
     td.set("cost_advantage", torch.ones_like(td["cost_advantage"]))  # every action looks costly
     out = loss(td)
-    # on-policy the surrogate is the mean advantage, and it is weighted by omega
-    assert out["cost_surrogate"].item() == pytest.approx(1.0, abs=1e-5)
-    assert out["loss_cost"].item() == pytest.approx(loss.safety_weight.item() * 1.0, abs=1e-5)
+    # on-policy the surrogate is the mean advantage (eq 6.12, "step") or its sum over each
+    # T-step trajectory ("episode": the unit of the omega update), weighted by omega
+    T = td.batch_size[1]
+    expected = 1.0 if units == "step" else float(T)
+    assert out["cost_surrogate"].item() == pytest.approx(expected, rel=1e-5)
+    assert out["loss_cost"].item() == pytest.approx(loss.safety_weight.item() * expected, rel=1e-5)
     actor.zero_grad()
     out["loss_cost"].backward()
     assert sum(p.grad.abs().sum() for p in actor.parameters() if p.grad is not None) > 0
@@ -106,14 +111,62 @@ def test_trust_region_backtracks_and_stops_at_threshold(threshold):
         assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
 
 
-def test_trust_region_without_backtracking_keeps_start_on_violation():
+@pytest.mark.parametrize("semantics,backtracks", [("continue", 1), ("mepol", 0)])
+def test_trust_region_without_backtracking_keeps_start_on_violation(semantics, backtracks):
     _, actor, loss, td = _setup(cost=False)
     loss.prepare(td)
     opt = torch.optim.SGD(actor.parameters(), lr=1e4)
     before = [p.detach().clone() for p in actor.parameters()]
-    info = KNNTrustRegion(loss, opt, kl_threshold=1e-3, max_backtracks=0).step(td)
-    assert info == {**info, "kept_steps": 0, "backtracks": 1, "steps": 1}
+    info = KNNTrustRegion(loss, opt, kl_threshold=1e-3, max_backtracks=0, semantics=semantics).step(td)
+    assert info == {**info, "kept_steps": 0, "backtracks": backtracks, "steps": 1}
     assert all(torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+
+
+def test_mepol_trust_region_ends_the_epoch_after_one_valid_retry():
+    """MEPOL's code: on a violation restore the parameters, retry at lr/2, /4, ... and stop at the first valid step."""
+    _, actor, loss, td = _setup(cost=False)
+    loss.prepare(td)
+    opt = torch.optim.SGD(actor.parameters(), lr=3.0)  # steps that overshoot the trust region
+    info = KNNTrustRegion(loss, opt, kl_threshold=0.05, max_steps=30, max_backtracks=10, semantics="mepol").step(td)
+    assert info["backtracks"] >= 1
+    assert info["steps"] < 30  # the loop ended at the first violation
+    # every forward step but the rejected one was kept, plus the one valid retry
+    assert info["kept_steps"] == info["steps"]
+    assert loss.kl(td).item() <= 0.05 and opt.param_groups[0]["lr"] == 3.0
+    # continue-semantics keeps stepping after the same rejection (rejected attempts count toward 30)
+    _, actor2, loss2, td2 = _setup(cost=False)
+    loss2.prepare(td2)
+    info2 = KNNTrustRegion(loss2, torch.optim.SGD(actor2.parameters(), lr=3.0), kl_threshold=0.05,
+                           semantics="continue").step(td2)
+    assert info2["steps"] > info["steps"]
+
+
+def test_trajectory_cost_estimate_is_zero_on_policy_and_credits_earlier_actions():
+    _, actor, loss, td = _setup()
+    loss.cost_estimate = "trajectory"
+    loss._in_keys = None
+    loss.prepare(td)
+    cost = torch.zeros_like(td["next", "cost"])
+    cost[0, -1] = 1.0  # one cost, at the last step of trajectory 0
+    td.set(("next", "cost"), cost)
+    out = loss(td)
+    assert out["cost_surrogate"].item() == pytest.approx(0.0, abs=1e-6)
+    actor.zero_grad()
+    out["loss_cost"].backward()
+    # the gradient reaches the log-std through every action of trajectory 0 (cumulative weights):
+    # raising the probability of trajectory 0's actions raises J_g
+    d_first = torch.autograd.grad(
+        loss(td)["loss_cost"], [p for n, p in actor.named_parameters() if "log_std" in n][0])[0]
+    assert d_first.abs().sum() > 0
+    # only trajectory 0's log-ratios carry a gradient (self-normalisation couples the rest weakly)
+    lr = torch.zeros(td.batch_size, requires_grad=True)
+    from torchrl_safe.estimators.knn import trajectory_importance_weights
+    w = trajectory_importance_weights(lr)
+    n, T = cost.shape[0], cost.shape[1]
+    j = (T * (n * T * w.reshape(n, T) - 1.0) * cost.squeeze(-1)).mean()
+    (g,) = torch.autograd.grad(j, lr)
+    assert (g[0] > 0).all()  # every step of the costly trajectory, not only the last, is blamed
+    assert (g[1:] <= 0).all()
 
 
 def test_trust_region_improves_entropy_within_threshold():
