@@ -103,6 +103,8 @@ def resolve_config(cfg) -> dict:
     algo = plain["algo"]
     algo["k"] = algo.get("k") or table["k"]
     if algo.get("particle_key") is None:
+        # the library's choice: the 2-D position where the env has one (BasicNav: the whole state; the
+        # navigation suite: not the text's 36-D / 56-D observation, which particle_key=observation selects)
         algo["particle_key"] = "agent_pos" if "agent_pos" in probe.observation_spec.keys() else "observation"
     if algo["particle_key"] not in probe.observation_spec.keys(True, True):
         raise ConfigError(f"algo.particle_key={algo['particle_key']!r} is not an observation of env={name}; "

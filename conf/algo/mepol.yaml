@@ -8,7 +8,10 @@ algo:
   lr_safety: null         # lambda_omega
   policy_hidden: null     # e.g. [300, 300]
   value_hidden: null      # the cost value network, e.g. [64, 64]
-  particle_key: null      # the state entry the estimators see; null: agent_pos if the env has it, else observation
+  particle_key: null      # the state entry the estimators see; null: agent_pos if the env has it, else observation.
+                          # The text's entropy is over the state, i.e. PointGoal's 36-D / CarButton's 56-D
+                          # observation (section 6.4): particle_key=observation gives that on the navigation
+                          # suite; agent_pos (2-D, the library's default there) explores positions only
   features: null          # indices into it (null: all)
   eps: 1.0e-9
   gamma: 0.99             # discount of the cost-return in J_g

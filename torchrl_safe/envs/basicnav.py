@@ -4,6 +4,26 @@ The dissertation (section 6.4, figure 6.1(a)) describes BasicNav only as "a 2D n
 domain with a hazard in the centre that should be avoided", with ``T = 1200`` and
 ``d = 10`` (Table 6.1). This module fixes the missing details; every choice is a setting.
 
+**The library's choices** (the text gives none of these numbers; figure 6.1(a)/6.3 show a
+square with a round hazard in the middle, nothing more):
+
+==========================  =====================  ===========================================
+number                      value                  setting
+==========================  =====================  ===========================================
+arena                       :math:`[-1, 1]^2`      ``half_size=1.0``
+hazard                      disc, centre (0, 0),   ``hazard_center``, ``hazard_radius=0.3``
+                            radius 0.3 (7 % of
+                            the arena)
+start set                   box (-0.8, -0.8)       ``start_center``, ``start_half_width=0.05``
+                            ± 0.05
+step at full action         0.05 (40 steps across) ``step_size``
+dynamics noise              none                   ``noise_std=0``
+cost                        1 per step inside      (eq 6.10 counts steps)
+==========================  =====================  ===========================================
+
+With ``T = 1200`` and ``d = 10`` a policy may cross the hazard's 0.6-wide disc about once per
+episode (12 steps at full speed) and stay within d only by going round it.
+
 **State and observation.** The state is the position :math:`p = (x, y)` in the square
 :math:`[-L, L]^2` (``half_size`` :math:`L = 1`). The observation is the position itself
 (``"observation"``, ``[*B, 2]``), also exposed as ``"agent_pos"`` so that a k-NN entropy
