@@ -155,7 +155,8 @@ def evaluate_exploration(cfg: dict, actor, seed: int, run_dir: Path | None = Non
     algo = cfg["algo"]
     estimator = KNNEntropyEstimator(k=algo["k"], features=algo.get("features"))
     entropy = estimator.entropy(estimator.fit(td["next", algo["particle_key"]], trajectory_dims=2)).item()
-    cost = mean_episode_cost(td["next", "cost"], td["next", "done"]).mean().item()
+    cost = mean_episode_cost(td["next", "cost"], td["next", "done"],
+                             per=algo.get("episode_cost_per", "trajectory")).mean().item()
     out = {"entropy": entropy, "episode_cost": cost, "cost_limit": cfg["cost_limit"]}
     try:
         view = density_view(env)
