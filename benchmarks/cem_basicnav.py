@@ -166,6 +166,10 @@ def main():
     if not results:
         parser.error(f"no finished runs in {out}")
     (out / "results.json").write_text(json.dumps(results, indent=2))
+    runs = Path(args.results) / f"cem_{args.env}_runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    for r in results:  # the per-run results (history and final evaluation) beside the table
+        (runs / f"{r['algo']}_seed{r['seed']}.json").write_text(json.dumps(r))
     report(args, results, time.perf_counter() - start)
 
 
@@ -217,6 +221,14 @@ def report(args, results, wall):
                   f"  [{'yes' if h_cem >= bar else 'no '}] CEM H >= MEPOL's H - 10% of MEPOL's range from the initial "
                   f"policy: {h_cem:.3f} vs {bar:.3f} (MEPOL {h_mep:.3f}, initial {h0:.3f})",
                   f"  [{'yes' if mep_ec > d else 'no '}] MEPOL unsafe: EC {mep_ec:.2f} vs d = {d:g}"]
+        healthy = [m for m in summary["mepol"] if m["H_last10"] > m["H_initial"]]
+        if 0 < len(healthy) < len(summary["mepol"]):  # a MEPOL seed ended below its initial entropy
+            h_h = statistics.fmean(m["H_last10"] for m in healthy)
+            bar_h = h_h - 0.1 * (h_h - statistics.fmean(m["H_initial"] for m in healthy))
+            lines.append(
+                f"  [{'yes' if h_cem >= bar_h else 'no '}] the same against the {len(healthy)} MEPOL seeds that ended "
+                f"above their initial entropy (the others collapsed): {h_cem:.3f} vs {bar_h:.3f} "
+                f"(MEPOL {h_h:.3f}; short by {max(0.0, bar_h - h_cem):.3f} nats)")
     sac = [a for a in ("sac_lag_rf", "sac_lag_ir") if a in summary]
     if sac and "cem" in summary:
         h_cem = statistics.fmean(m["H_last10"] for m in summary["cem"])
@@ -259,6 +271,7 @@ def figure(args, results, d, path):
     axes[1].axhline(d, color="red", ls="--", label=f"d = {d:g}")
     axes[1].set(title=f"{args.env}: cost per T-step trajectory", xlabel="epoch", ylabel="episode cost")
     axes[1].set_yscale("symlog", linthresh=1.0)
+    axes[1].set_ylim(bottom=0.0)
     for ax in axes:
         ax.legend(fontsize=8)
     fig.tight_layout()
