@@ -18,8 +18,12 @@ wall). **Right wall** (``right_wall="inelastic"``, the default): also :math:`v_{
 :math:`x_{t+1} = 0.6` and :math:`v_{t+1} > 0`. Gymnasium has no rule there because its episode
 ends at the goal (0.45) before the wall; chapter 6's trajectories run all ``T`` steps, and
 without the rule a car that reaches 0.6 at speed keeps :math:`v = 0.07` while clipped to the
-wall (gravity there pushes right), i.e. it sticks at one state that the k-NN entropy sees as
-a point mass. ``right_wall="none"`` keeps the old behaviour. Start:
+wall (gravity there pushes right), so even full reverse thrust holds it at the wall for about
+75 steps; with the rule a push to the left leaves the wall at once. A car that keeps pushing
+right stays at one exact state under either rule ((0.6, 0) here, (0.6, 0.07) without it),
+which the k-NN entropy sees as duplicate particles (measured: 42 % of one MEPOL policy's
+states, ``benchmarks/results/cem_mountaincar.md``). ``right_wall="none"`` keeps the old
+behaviour. Start:
 :math:`x_0 \sim U(-0.6, -0.4)`, :math:`v_0 = 0`. Reward as gymnasium's:
 :math:`-0.1 a_t^2`, plus 100 on reaching the goal (:math:`x \ge 0.45` and
 :math:`v \ge` ``goal_velocity``). **Cost** :math:`c_t = 1` when :math:`x_{t+1} <`
