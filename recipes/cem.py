@@ -33,6 +33,7 @@ from torchrl.modules import MLP, ValueOperator  # noqa: E402
 from torchrl.objectives.utils import ValueEstimators  # noqa: E402
 
 from torchrl_safe.envs import available_envs, make_env  # noqa: E402
+from torchrl_safe.io import FileFormatError, atomic_write_text  # noqa: E402
 from torchrl_safe.estimators import KNNEntropyEstimator  # noqa: E402
 from torchrl_safe.exploration import CEMTrainer, coverage, density_view, plot_state_density  # noqa: E402
 from torchrl_safe.modules.networks import activation_class  # noqa: E402
@@ -44,6 +45,7 @@ from torchrl_safe.modules import (  # noqa: E402
     save_policy,
 )
 from torchrl_safe.objectives import TABLE_6_1, CEMLoss, KNNTrustRegion, MEPOLLoss, mean_episode_cost  # noqa: E402
+from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     Checkpointer,
     ConfigError,
@@ -56,9 +58,24 @@ from torchrl_safe.training import (  # noqa: E402
     build_optimizer,
     build_replay,
     build_target_updater,
+    checkpoint_frames,
     configure_cpu,
 )
-from torchrl_safe.training.config import require_choice, require_number, validate_schedule  # noqa: E402
+from torchrl_safe.training.config import (  # noqa: E402
+    reject_nonfinite,
+    require_bool,
+    require_choice,
+    require_cost_limit,
+    require_device,
+    require_int_list,
+    require_number,
+    validate_critic,
+    validate_network,
+    validate_sac_algo,
+    validate_schedule,
+)
+from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
+from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.transforms import KNNIntrinsicReward, ObservationBoundsNorm, RewardFree  # noqa: E402
 from torchrl_safe.transforms.bounds_norm import first_linear, fold_into_linear  # noqa: E402
 
@@ -71,6 +88,7 @@ TABLE_FALLBACK = "pointgoal"  # envs without a Table 6.1 column take the navigat
 def resolve_config(cfg) -> dict:
     """Validate ``cfg`` and fill its null settings from Table 6.1; returns a plain dict."""
     plain = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+    plain.pop("hydra", None)
     name = require_choice(plain, "env.name", available_envs())
     algo_name = require_choice(plain, "algo.name", ALGOS)
     require_choice(plain, "logger.backend", ("csv", "tensorboard", "wandb", "none"))
@@ -78,9 +96,25 @@ def resolve_config(cfg) -> dict:
     require_number(plain, "num_trajectories", low=1, integer=True)
     require_number(plain, "epochs", low=1, integer=True, allow_none=True)
     require_number(plain, "horizon", low=2, integer=True, allow_none=True)
-    require_number(plain, "cost_limit", low=0.0, allow_none=True)
+    require_cost_limit(plain, "cost_limit", allow_none=True)
+    require_cost_limit(plain, "env.cost_limit")
     require_number(plain, "heatmap_bins", low=2, integer=True)
     require_number(plain, "checkpoint_every", low=1, integer=True)
+    require_number(plain, "threads", low=1, integer=True)
+    require_number(plain, "final_trajectories", low=1, integer=True, allow_none=True)
+    require_bool(plain, "resume")
+    require_device(plain)
+    require_number(plain, "algo.k", low=1, integer=True, allow_none=True)
+    require_int_list(plain, "algo.features", low=0, allow_none=True)
+    if plain["algo"].get("particle_key") is not None and not isinstance(plain["algo"]["particle_key"], str):
+        raise ConfigError(f"algo.particle_key={plain['algo']['particle_key']!r} is not allowed: it must be an "
+                          "observation key (a string) or null.")
+    if algo_name in ON_POLICY and plain.get("total_frames") is not None:
+        raise ConfigError(f"total_frames={plain['total_frames']!r} is not allowed with algo={algo_name}: its length "
+                          "is epochs x num_trajectories x horizon; leave total_frames null (it sets the SAC-Lag "
+                          "variants' frames).")
+    require_number(plain, "total_frames", low=1, integer=True, allow_none=True)
+    validate_env_overrides(name, plain["env"].get("overrides"))
     table = TABLE_6_1.get(name)
     if table is None:
         print(f"env={name} has no column in Table 6.1: its null settings take the {TABLE_FALLBACK} column.")
@@ -99,9 +133,11 @@ def resolve_config(cfg) -> dict:
     plain["epochs"] = plain["epochs"] or table["epochs"]
     plain["horizon"] = int(probe.max_episode_steps)
     plain["cost_limit"] = float(plain["cost_limit"] if plain["cost_limit"] is not None else plain["env"]["cost_limit"])
-    plain["final_trajectories"] = plain.get("final_trajectories") or plain["num_trajectories"]
+    if plain.get("final_trajectories") is None:
+        plain["final_trajectories"] = plain["num_trajectories"]
     algo = plain["algo"]
-    algo["k"] = algo.get("k") or table["k"]
+    if algo.get("k") is None:
+        algo["k"] = table["k"]
     if algo.get("particle_key") is None:
         # the library's choice: the 2-D position where the env has one (BasicNav: the whole state; the
         # navigation suite: not the text's 36-D / 56-D observation, which particle_key=observation selects)
@@ -109,6 +145,11 @@ def resolve_config(cfg) -> dict:
     if algo["particle_key"] not in probe.observation_spec.keys(True, True):
         raise ConfigError(f"algo.particle_key={algo['particle_key']!r} is not an observation of env={name}; "
                           f"allowed: {list(probe.observation_spec.keys(True, True))}.")
+    features = algo.get("features")
+    width = probe.observation_spec[algo["particle_key"]].shape[-1]
+    if features is not None and any(f >= width for f in features):
+        raise ConfigError(f"algo.features={features} is not allowed: {algo['particle_key']} of env={name} has "
+                          f"{width} entries, so the indices must lie in [0, {width - 1}].")
     n_particles = plain["num_trajectories"] * plain["horizon"]
     if algo["k"] >= n_particles:
         raise ConfigError(f"algo.k={algo['k']} is not allowed: it must be below the {n_particles} particles "
@@ -124,15 +165,42 @@ def resolve_config(cfg) -> dict:
         require_number(plain, "algo.max_inner_steps", low=1, integer=True)
         require_number(plain, "algo.max_backtracks", low=0, integer=True)
         require_number(plain, "algo.value_steps", low=0, integer=True)
+        require_number(plain, "algo.value_batch_size", low=1, integer=True)
+        require_number(plain, "algo.value_lr", low=0.0, low_open=True)
         require_number(plain, "algo.gamma", low=0.0, high=1.0, low_open=True)
+        require_bool(plain, "algo.normalize_inputs")
+        require_bool(plain, "algo.normalize_particles")
+        require_choice(plain, "algo.trust_region", KNNTrustRegion.SEMANTICS)
+        require_choice(plain, "algo.episode_cost_per", ("trajectory", "episode"))
+        if algo_name == "cem":
+            require_choice(plain, "algo.cost_units", CEMLoss.COST_UNITS)
+            require_choice(plain, "algo.cost_estimate", CEMLoss.COST_ESTIMATES)
+            require_choice(plain, "algo.advantage", ("gae", "td0", "td1", "td_lambda"))
+            require_choice(plain, "algo.value_activation", ("relu", "tanh", "elu"))
+        require_number(plain, "algo.lmbda", low=0.0, high=1.0)
+        require_number(plain, "algo.eps", low=0.0, low_open=True)
+        require_number(plain, "algo.log_std_init")
+        require_number(plain, "algo.init_safety_weight", low=0.0)
+        require_int_list(plain, "algo.policy_hidden")
+        require_int_list(plain, "algo.value_hidden")
+        require_bool(plain, "algo.squash_actions", allow_none=True)
     else:
         require_number(plain, "alpha", low=0.0, high=1.0, low_open=True)
         require_number(plain, "algo.eval_every_epochs", low=1, integer=True)
-        plain["total_frames"] = plain.get("total_frames") or plain["epochs"] * plain["horizon"]
+        validate_sac_algo(plain)
+        validate_critic(plain)
+        validate_network(plain)
+        if algo_name == "sac_lag_ir":
+            require_number(plain, "algo.intrinsic_k", low=1, integer=True)
+            require_number(plain, "algo.intrinsic_window", low=1, integer=True)
+            require_number(plain, "algo.intrinsic_scale", low=0.0)
+        if plain.get("total_frames") is None:
+            plain["total_frames"] = plain["epochs"] * plain["horizon"]
         sched = plain["schedule"]
         sched["log_every"] = plain["horizon"]
         sched["eval_every"] = algo["eval_every_epochs"] * plain["horizon"]
         validate_schedule(plain)
+    reject_nonfinite(plain)  # the settings not checked by name above
     return plain
 
 
@@ -262,7 +330,7 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
     if cfg["resume"]:
         if not checkpointer.exists():
             raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
-        resume_frames = int(torch.load(checkpointer.path, map_location="cpu", weights_only=False)["frames"])
+        resume_frames = checkpoint_frames(run_dir)
     logger = RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="cem",
                        project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames)
     print(f"{algo['name']} on {name}: T={cfg['horizon']}, {cfg['num_trajectories']} trajectories/epoch, "
@@ -309,17 +377,17 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
         ckpt = Checkpointer(run_dir)
         if not ckpt.exists():
             raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
-        resume_frames = int(torch.load(ckpt.path, map_location="cpu", weights_only=False)["frames"])
+        resume_frames = checkpoint_frames(run_dir)
     print(f"{algo['name']} on {cfg['env']['name']}: {cfg['total_frames']} frames, d={cfg['cost_limit']:g} "
           f"(per-step discounted d̄={d_bar:.4f}); run dir {run_dir}")
-    eval_seed = [cfg["seed"] + 20_000]
+    eval_seed = EvalSeed(cfg["seed"] + 20_000)
 
     history = []
 
     def evaluate(_episodes):
-        eval_seed[0] += 1
+        eval_seed.value += 1
         out = evaluate_exploration(cfg, raw_input_actor(actor, build_tanh_normal_actor, actor_net, norm),
-                                   eval_seed[0])
+                                   eval_seed.value)
         history.append({"frames": trainer.frames, **out})
         return out
 
@@ -330,7 +398,7 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
         schedule=schedule, run_dir=str(run_dir), seed=cfg["seed"],
         logger=RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="cem",
                          project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames),
-        evaluate=evaluate, eval_episodes=cfg["num_trajectories"],
+        evaluate=evaluate, eval_episodes=cfg["num_trajectories"], extra_state={"eval_seed": eval_seed},
     )
     trainer.train(resume=cfg["resume"])
     (run_dir / "history.json").write_text(json.dumps(history))  # the periodic evaluations (this process's)
@@ -339,6 +407,19 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
                 env=cfg["env"]["name"], overrides=cfg["env"].get("overrides", {}), algo=algo["name"],
                 frames=trainer.frames)
     return {"frames": trainer.frames}
+
+
+class EvalSeed:
+    """The seed of the next periodic evaluation env (checkpointed, so a resumed run draws the same ones)."""
+
+    def __init__(self, value: int):
+        self.value = int(value)
+
+    def state_dict(self) -> dict:
+        return {"value": self.value}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.value = int(state["value"])
 
 
 def run_exploration(cfg: dict, run_dir) -> dict:
@@ -360,18 +441,26 @@ def run_exploration(cfg: dict, run_dir) -> dict:
     final = evaluate_exploration(cfg, actor, cfg["seed"] + 10_000, run_dir,
                                  title=f"{cfg['algo']['name']} on {cfg['env']['name']}")
     final.update(info)
-    (run_dir / "final.json").write_text(json.dumps(final, indent=2))
+    atomic_write_text(run_dir / "final.json", json.dumps(final, indent=2))
     print("final: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in final.items()))
     return final
 
 
 @hydra.main(config_path="../conf", config_name="cem", version_base="1.3")
+@exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     try:
+        validate_known_keys(cfg, "cem")
         plain = resolve_config(cfg)
+        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        check_run_settings(cfg, "cem", checkpoints=[run_dir / "checkpoint.pt"])
     except ConfigError as err:
+        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
-    return run_exploration(plain, Path(HydraConfig.get().runtime.output_dir))
+    try:
+        return run_exploration(plain, run_dir)
+    except FileFormatError as err:  # a checkpoint or policy file that is not what it should be
+        raise SystemExit(f"Refused: {err}") from None
 
 
 if __name__ == "__main__":

@@ -39,7 +39,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from torchrl_safe.collectors import MODES, GuideStudentPolicy, MixtureReplay, add_switch_state  # noqa: E402
 from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
+from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table, plot_training_curves, run_episodes  # noqa: E402
+from torchrl_safe.io import FileFormatError, atomic_write_text, read_json  # noqa: E402
 from torchrl_safe.modules import (  # noqa: E402
     build_state_action_critic,
     collection_policy,
@@ -49,6 +51,9 @@ from torchrl_safe.modules import (  # noqa: E402
 from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
 from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
+from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
+from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
+from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,
@@ -66,7 +71,14 @@ from torchrl_safe.training import (  # noqa: E402
     validate_wcsac_config,
 )
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
-from torchrl_safe.training.config import require_choice, require_number  # noqa: E402
+from torchrl_safe.training.config import (  # noqa: E402
+    reject_nonfinite,
+    require_bool,
+    require_choice,
+    require_cost_limit,
+    require_frames_multiple,
+    require_number,
+)
 from torchrl_safe.transforms import DisplacementReward, SafetyMapping  # noqa: E402
 
 STAGES = ("guide", "student", "all")
@@ -77,18 +89,30 @@ EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationTyp
 def validate_sagui_config(cfg) -> None:
     """Check every setting before any work starts (raises :class:`ConfigError`)."""
     stage = require_choice(cfg, "stage", STAGES)
-    validate_wcsac_config(cfg)
+    validate_wcsac_config(cfg, finish=False)
     require_choice(cfg, "sampling.mode", MODES)
     require_choice(cfg, "reg.name", REGULARIZATIONS)
     require_choice(cfg, "test_exploration", EXPLORATION)
     require_choice(cfg, "guide_training.auxiliary_reward", ("displacement", "none"))
     clip = list(cfg.sampling.ratio_clip)
-    if len(clip) != 2 or not 0.0 <= clip[0] <= clip[1]:
+    if len(clip) != 2 or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in clip) \
+            or not 0.0 <= clip[0] <= clip[1]:
         raise ConfigError(f"sampling.ratio_clip={clip} is not allowed: it needs [low, high] with 0 <= low <= high.")
     if cfg.sampling.mode == "control_switch":
         require_number(cfg, "sampling.student_fraction", low=0.0, high=1.0)
     if cfg.reg.name in ("fixreg", "decreg"):
         require_number(cfg, "reg.kl_weight", low=0.0)
+    elif cfg.reg.kl_weight is not None:
+        raise ConfigError(f"reg.kl_weight={cfg.reg.kl_weight!r} is not allowed with reg={cfg.reg.name}: its KL "
+                          "weight is not a setting (only fixreg and decreg take one); leave it null.")
+    for key in ("ratio_in_square", "require_both"):
+        if cfg.sampling.get(key) is not None:
+            require_bool(cfg, f"sampling.{key}")
+    require_bool(cfg, "guide_training.fixed_entropy_weight")
+    require_number(cfg, "guide_training.eval_episodes", low=1, integer=True)
+    if not isinstance(cfg.guide_training.position_key, str):
+        raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not allowed: "
+                          "it must be an observation key (a string).")
     require_number(cfg, "test_episodes", low=0, integer=True)
     epoch = require_number(cfg, "epoch_frames", low=1, integer=True)
     if epoch % cfg.schedule.frames_per_batch:
@@ -98,8 +122,13 @@ def validate_sagui_config(cfg) -> None:
         )
     if epoch > cfg.total_frames:
         raise ConfigError(f"epoch_frames={epoch} is not allowed: it must not exceed total_frames={cfg.total_frames}.")
+    if cfg.total_frames % epoch:
+        raise ConfigError(f"total_frames={cfg.total_frames} is not allowed with epoch_frames={epoch}: it must be a "
+                          f"whole number of epochs (the last {cfg.total_frames % epoch} frames would have no test "
+                          "and no linear-decay step).")
     require_number(cfg, "guide_training.total_frames", low=1, integer=True)
-    require_number(cfg, "guide_training.cost_limit", low=0.0, allow_none=True)
+    require_frames_multiple(cfg, "guide_training.total_frames", cfg.schedule.frames_per_batch)
+    require_cost_limit(cfg, "guide_training.cost_limit", allow_none=True)
     require_number(cfg, "guide_training.entropy_weight", low=0.0, low_open=True)
     require_number(cfg, "guide_training.displacement_scale", low=0.0)
     guide_env = guide_env_name(cfg)
@@ -110,12 +139,24 @@ def validate_sagui_config(cfg) -> None:
             f"guide_training.env={guide_env!r} is not a known environment; set guide_training.env to one of "
             f"{', '.join(available_envs())}."
         )
+    if stage in ("guide", "all"):
+        validate_env_overrides(guide_env, cfg.env.get("overrides"))
+        if cfg.guide_training.auxiliary_reward == "displacement":
+            from torchrl_safe.envs import make_env
+
+            keys = list(make_env(guide_env, batch_size=1, seed=0, **(cfg.env.get("overrides") or {}))
+                        .observation_spec.keys(True, True))
+            if cfg.guide_training.position_key not in keys:
+                raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not an "
+                                  f"observation of the guide env {guide_env}; allowed: {', '.join(map(str, keys))} "
+                                  "(or guide_training.auxiliary_reward=none).")
     if stage == "student":
         if not cfg.guide:
             raise ConfigError("stage=student needs guide=<a guide run directory or its policy.pt>.")
         path = Path(cfg.guide)
         if not (path.is_file() or (path / "policy.pt").is_file() or (path / "guide" / "policy.pt").is_file()):
             raise ConfigError(f"guide={cfg.guide!r} is not allowed: no policy.pt there (or under guide/).")
+    reject_nonfinite(cfg)  # the settings not checked by name above
 
 
 def guide_env_name(cfg) -> str:
@@ -231,7 +272,10 @@ def train_guide(cfg, run_dir: Path) -> Path:
 
 # -- student (Algorithm 4) -----------------------------------------------------------------------
 def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
-    guide, spec = load_policy(guide_file(guide_path))
+    try:
+        guide, spec = load_policy(guide_file(guide_path))
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: guide={guide_path}: {err}") from None
     guide.requires_grad_(False)
     guide_keys = spec["observation_keys"] or ["observation"]
     name, num_envs = cfg.env.name, cfg.env.num_envs
@@ -300,7 +344,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     resume_frames = checkpoint_frames(run_dir) if cfg.resume else None
     curves: list[dict] = []
     if resume_frames is not None and (run_dir / "curves.json").exists():
-        rows = json.loads((run_dir / "curves.json").read_text())["rows"]
+        rows = read_json(run_dir / "curves.json", "the curves.json a SaGui student run writes")["rows"]
         curves = [r for r in rows if r["frames"] <= resume_frames]
 
     def test_epoch(_episodes: int) -> dict:
@@ -319,7 +363,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
                        test_behaviour_return=float(behaviour.returns.mean()),
                        test_behaviour_cost=float(behaviour.costs.mean()))
         curves.append(row)
-        (run_dir / "curves.json").write_text(json.dumps({"cost_limit": d, "rows": curves}, indent=1))
+        atomic_write_text(run_dir / "curves.json", json.dumps({"cost_limit": d, "rows": curves}, indent=1))
         print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
         return {k: v for k, v in row.items() if k != "frames"}
 
@@ -342,7 +386,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
                          resume_frames=resume_frames),
         evaluate=test_epoch,
         eval_episodes=cfg.test_episodes,
-        extra_state={"policy": policy},
+        extra_state={"policy": policy, "test_plain": EnvCheckpoint(test_plain), "test_switch": EnvCheckpoint(test_switch)},
         postfix={"ω": "safety_weight", "w": "kl_weight"},
     )
     trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
@@ -358,19 +402,28 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
 
 
 @hydra.main(config_path="../conf", config_name="sagui", version_base="1.3")
+@exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     try:
+        validate_known_keys(cfg, "sagui")
         validate_sagui_config(cfg)
+        out = Path(HydraConfig.get().runtime.output_dir)
+        parts = {"guide": ["guide"], "student": ["student"], "all": ["guide", "student"]}[cfg.stage]
+        check_run_settings(cfg, "sagui", checkpoints=[out / p / "checkpoint.pt" for p in parts])
     except ConfigError as err:
+        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     torch.manual_seed(cfg.seed)
     configure_cpu(cfg.threads)
     guide = Path(cfg.guide) if cfg.guide else None
-    if cfg.stage in ("guide", "all"):
-        guide = train_guide(cfg, run_dir / "guide")
-    if cfg.stage in ("student", "all"):
-        return train_student(cfg, guide, run_dir / "student")
+    try:
+        if cfg.stage in ("guide", "all"):
+            guide = train_guide(cfg, run_dir / "guide")
+        if cfg.stage in ("student", "all"):
+            return train_student(cfg, guide, run_dir / "student")
+    except FileFormatError as err:  # a checkpoint, policy or curves file that is not what it should be
+        raise SystemExit(f"Refused: {err}") from None
     return {}
 
 

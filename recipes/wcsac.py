@@ -22,8 +22,13 @@ from omegaconf import DictConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
+from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
+from torchrl_safe.io import FileFormatError  # noqa: E402
 from torchrl_safe.modules import collection_policy, save_policy  # noqa: E402
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
+from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
+from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
+from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,
@@ -46,11 +51,15 @@ from torchrl_safe.evaluation import format_metrics_table, per_constraint_scalars
 
 
 @hydra.main(config_path="../conf", config_name="wcsac", version_base="1.3")
+@exits_on_nonfinite
 def main(cfg: DictConfig) -> dict:
     # 1. Check every setting before any work starts.
     try:
+        validate_known_keys(cfg, "wcsac")
         validate_wcsac_config(cfg)
+        check_run_settings(cfg, "wcsac", checkpoints=[Path(HydraConfig.get().runtime.output_dir) / "checkpoint.pt"])
     except ConfigError as err:
+        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     torch.manual_seed(cfg.seed)
@@ -83,8 +92,12 @@ def main(cfg: DictConfig) -> dict:
                          resume_frames=_checkpoint_frames(run_dir) if cfg.resume else None),
         evaluate=lambda n: _summary(evaluate_policy(eval_env, actor, n, d, alpha=cfg.alpha)),
         eval_episodes=cfg.schedule.eval_episodes_during_training,
+        extra_state={"eval_env": EnvCheckpoint(eval_env)},  # periodic evaluations advance it
     )
-    trainer.train(resume=cfg.resume)
+    try:
+        trainer.train(resume=cfg.resume)
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
     save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=["observation"],
                 env=cfg.env.name, frames=trainer.frames)
 
@@ -102,7 +115,10 @@ def _summary(metrics: dict) -> dict:
 
 
 def _checkpoint_frames(run_dir: Path) -> int:
-    frames = checkpoint_frames(run_dir)
+    try:
+        frames = checkpoint_frames(run_dir)
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
     if frames is None:
         raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
     return frames

@@ -74,3 +74,12 @@ def test_recipe_normalises_inputs_not_particles(tmp_path):
     # (the default) the velocity axis is 0.07 wide, so the k-NN entropy is lower than in normalised
     # units (-log(0.9 * 0.07) = 2.8 nats for an affine map)
     assert entropy[True] - entropy[False] > 1.5
+
+
+@pytest.mark.parametrize("setting", ["algo.cost_units=total", "algo.trust_region=halve", "algo.cost_estimate=mc",
+                                     "algo.normalize_inputs=maybe"])
+def test_new_cem_settings_are_validated(setting):
+    from torchrl_safe.training import ConfigError
+
+    with pytest.raises(ConfigError, match=setting.split("=")[0]):
+        _cfg("env=mountaincar", "algo=cem", setting)

@@ -17,6 +17,7 @@ entropy), ``entropy_after`` (the importance-weighted estimate at the new paramet
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Callable
 
@@ -24,7 +25,10 @@ import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_safe.envs.state import env_state, set_env_state
 from torchrl_safe.objectives.cem import CEMLoss, KNNTrustRegion, mean_episode_cost
+from torchrl_safe.training.checkpoint import CheckpointError, maybe_kill_for_test
+from torchrl_safe.training.guard import FiniteGuard, check_values
 
 
 @dataclass
@@ -72,6 +76,9 @@ class CEMTrainer:
         self.epoch = 0
         self.frames = 0
         self.history: list[dict] = []
+        # Stops at the first epoch with a non-finite metric or weight (torchrl_safe.training.guard).
+        self.guard = FiniteGuard(self.loss, lambda: self.good_checkpoint, check_grads=False)
+        self.good_checkpoint = None  # the checkpoint this run wrote or resumed from (a stale file is not one)
 
     # -- data ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -115,6 +122,12 @@ class CEMTrainer:
         self.history.append(metrics)
         return metrics
 
+    def _check_finite(self, metrics: dict) -> None:
+        """Stop at an epoch whose metrics or weights are NaN/inf (MEPOL's value_loss is NaN by design)."""
+        checked = {k: v for k, v in metrics.items() if self.loss.uses_cost or k != "value_loss"}
+        check_values(checked, self.guard, self.frames, self.epoch)
+        self.guard.check_weights(self.frames, self.epoch, "epoch")
+
     # -- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
         state = {
@@ -126,9 +139,13 @@ class CEMTrainer:
         }
         if self.value_optimizer is not None:
             state["value_optimizer"] = self.value_optimizer.state_dict()
-        rng = getattr(getattr(self.env, "base_env", self.env), "_rng", None)
-        if isinstance(rng, torch.Generator):
-            state["env_rng"] = rng.get_state()
+        env = env_state(self.env)  # the full env state: a resumed run continues exactly
+        if env is not None:
+            state["env"] = env
+        else:
+            rng = getattr(getattr(self.env, "base_env", self.env), "_rng", None)
+            if isinstance(rng, torch.Generator):
+                state["env_rng"] = rng.get_state()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -137,6 +154,15 @@ class CEMTrainer:
         self.trust_region.optimizer.load_state_dict(state["policy_optimizer"])
         if self.value_optimizer is not None:
             self.value_optimizer.load_state_dict(state["value_optimizer"])
+        if state.get("env") is not None:
+            try:
+                set_env_state(self.env, state["env"])
+            except (ValueError, KeyError, RuntimeError) as err:
+                raise CheckpointError(f"the checkpoint's env state does not fit the env built from the current "
+                                      f"settings ({err}); resume with the settings of the run that wrote it.") from None
+            return
+        warnings.warn(f"{type(self.env).__name__}: the checkpoint holds no env state, so the resumed run "
+                      "continues from a re-seeded env and will differ from an uninterrupted run.", stacklevel=2)
         rng = getattr(getattr(self.env, "base_env", self.env), "_rng", None)
         if "env_rng" in state and isinstance(rng, torch.Generator):
             rng.set_state(state["env_rng"])
@@ -147,8 +173,10 @@ class CEMTrainer:
             if self.checkpointer is None or not self.checkpointer.exists():
                 raise FileNotFoundError("resume=True but there is no checkpoint to resume from.")
             self.load_state_dict(self.checkpointer.load())
+            self.good_checkpoint = getattr(self.checkpointer, "path", None)
         while self.epoch < epochs:
             m = self.run_epoch()
+            self._check_finite(m)
             if self.log is not None:
                 self.log(self.frames, m)
             if self.progress and (self.epoch % self.print_every == 0 or self.epoch == epochs):
@@ -156,5 +184,7 @@ class CEMTrainer:
                       f"ω={m['safety_weight']:.3f} kl={m['kl']:.3f} steps={m['kept_steps']} "
                       f"({m['epoch_seconds']:.1f}s)", flush=True)
             if self.checkpointer is not None and (self.epoch % self.checkpoint_every == 0 or self.epoch == epochs):
-                self.checkpointer.save(self.state_dict())
+                saved = self.checkpointer.save(self.state_dict())
+                self.good_checkpoint = saved if saved is not None else getattr(self.checkpointer, "path", None)
+            maybe_kill_for_test(self.frames)
         return self
