@@ -217,7 +217,7 @@ def report(args, results, wall):
         lines += ["", "done-when check (means over seeds, last 10 epochs):",
                   f"  [{'yes' if safe * 3 >= 2 * len(ec_cem) else 'no '}] CEM EC <= d in >= 2/3 of seeds: {safe}/"
                   f"{len(ec_cem)} (EC per seed {', '.join(f'{c:.2f}' for c in ec_cem)}; the "
-                  f"{'lowest' if safe == 0 else 'worst'} is {max(ec_cem) - d:+.2f} from d)",
+                  f"{'lowest' if safe == 0 else 'worst'} is {(min(ec_cem) if safe == 0 else max(ec_cem)) - d:+.2f} from d)",
                   f"  [{'yes' if h_cem >= bar else 'no '}] CEM H >= MEPOL's H - 10% of MEPOL's range from the initial "
                   f"policy: {h_cem:.3f} vs {bar:.3f} (MEPOL {h_mep:.3f}, initial {h0:.3f})",
                   f"  [{'yes' if mep_ec > d else 'no '}] MEPOL unsafe: EC {mep_ec:.2f} vs d = {d:g}"]
