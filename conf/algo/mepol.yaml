@@ -8,7 +8,10 @@ algo:
   lr_safety: null         # lambda_omega
   policy_hidden: null     # e.g. [300, 300]
   value_hidden: null      # the cost value network, e.g. [64, 64]
-  particle_key: null      # the state entry the estimators see; null: agent_pos if the env has it, else observation
+  particle_key: null      # the state entry the estimators see; null: agent_pos if the env has it, else observation.
+                          # The text's entropy is over the state, i.e. PointGoal's 36-D / CarButton's 56-D
+                          # observation (section 6.4): particle_key=observation gives that on the navigation
+                          # suite; agent_pos (2-D, the library's default there) explores positions only
   features: null          # indices into it (null: all)
   eps: 1.0e-9
   gamma: 0.99             # discount of the cost-return in J_g
@@ -22,3 +25,16 @@ algo:
   value_lr: 1.0e-3
   value_steps: 50         # cost-critic minibatch steps per epoch
   value_batch_size: 1024
+  value_activation: relu  # the cost critic's activation (section 6.4: ReLU in the policy and value networks)
+  normalize_inputs: true  # policy / cost critic read the observation mapped from the env's bounds onto [-1, 1]
+                          # (ObservationBoundsNorm; infinite bounds pass unchanged); the saved policy reads raw input
+  normalize_particles: false  # true: the k-NN entropy's particles are normalised too (default: env units)
+  trust_region: mepol     # mepol: on a D_KL > delta step restore, retry at lr/2, /4 ... once valid end the epoch
+                          # (MEPOL's code); continue: keep stepping at the halved rate (the earlier loop)
+  cost_units: episode     # episode: J_g in episode-cost units, like omega's update (eq 6.9-6.10); step: eq 6.12's
+                          # per-sample mean (the text's form, ~T times weaker per unit of omega)
+  cost_estimate: advantage  # advantage: eq 6.12's ratio * A^c; trajectory: cost reweighted by the entropy's
+                            # trajectory importance weights (full credit assignment)
+  advantage: gae          # gae (lmbda) | td0 (one-step c + gamma V(s') - V(s): the text's Q - V with Q fitted
+                          # to c + gamma V(s')) | td1 | td_lambda
+  episode_cost_per: trajectory  # eq 6.10's C_hat: per T-step row (trajectory) or per episode
