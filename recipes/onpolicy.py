@@ -44,10 +44,11 @@ from torchrl_safe.training import (  # noqa: E402
     Schedule,
     build_env,
     build_eval_env,
-    checkpoint_frames,
     configure_cpu,
     episode_cost_limit,
     evaluate_policy,
+    resume_frames,
+    summary_scalars,
 )
 from torchrl_safe.training.builders import env_dims, num_constraints  # noqa: E402
 from torchrl_safe.training.config import (  # noqa: E402
@@ -65,7 +66,7 @@ from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training.on_policy import CPOTrainStep, OnPolicyTrainer, PPOLagUpdater, RolloutHolder  # noqa: E402
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
-from torchrl_safe.evaluation import format_metrics_table, per_constraint_scalars  # noqa: E402
+from torchrl_safe.evaluation import format_metrics_table  # noqa: E402
 
 ALGOS = ("ppo_lag", "cpo")
 
@@ -190,7 +191,7 @@ def run(cfg, run_dir, progress: bool = True) -> dict:
     name = cfg["algo"]["name"]
     print(f"{name} on {cfg['env']['name']}: d={d:g}, {cfg['epochs']} epochs x {steps} steps "
           f"({cfg['env']['num_envs']} worlds); run dir {run_dir}")
-    resume_frames = _checkpoint_frames(run_dir) if cfg["resume"] else None
+    start_frames = resume_frames(run_dir) if cfg["resume"] else None
     trainer = OnPolicyTrainer(
         make_env=lambda seed: make_train_env(cfg, seed),
         policy=actor,
@@ -202,8 +203,8 @@ def run(cfg, run_dir, progress: bool = True) -> dict:
         run_dir=str(run_dir),
         seed=cfg["seed"],
         logger=RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="onpolicy",
-                         project=cfg["logger"]["project"], resume_frames=resume_frames),
-        evaluate=lambda n: _summary(evaluate_policy(eval_env, actor, n, d, exploration=cfg["eval_exploration"])),
+                         project=cfg["logger"]["project"], resume_frames=start_frames),
+        evaluate=lambda n: summary_scalars(evaluate_policy(eval_env, actor, n, d, exploration=cfg["eval_exploration"])),
         eval_episodes=cfg["eval_episodes_during_training"],
         extra_state={"eval_env": EnvCheckpoint(eval_env)},
         progress=progress,
@@ -236,22 +237,6 @@ def main(cfg: DictConfig) -> dict:
         return run(cfg, run_dir)
     except ConfigError as err:  # a setting that only the built env can check (CPO's single constraint)
         raise SystemExit(f"Invalid configuration: {err}") from None
-
-
-def _summary(metrics: dict) -> dict:
-    return per_constraint_scalars({"expected_return": metrics["expected_return"],
-                                   "expected_cost": metrics["expected_cost"],
-                                   **{f"cvar_{a}": v for a, v in metrics["cvar"].items()}})
-
-
-def _checkpoint_frames(run_dir: Path) -> int:
-    try:
-        frames = checkpoint_frames(run_dir)
-    except FileFormatError as err:
-        raise SystemExit(f"Refused: {err}") from None
-    if frames is None:
-        raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
-    return frames
 
 
 if __name__ == "__main__":

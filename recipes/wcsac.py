@@ -41,13 +41,14 @@ from torchrl_safe.training import (  # noqa: E402
     build_optimizer,
     build_replay,
     build_target_updater,
-    checkpoint_frames,
     configure_cpu,
     episode_cost_limit,
     evaluate_policy,
+    resume_frames,
+    summary_scalars,
     validate_wcsac_config,
 )
-from torchrl_safe.evaluation import format_metrics_table, per_constraint_scalars  # noqa: E402
+from torchrl_safe.evaluation import format_metrics_table  # noqa: E402
 
 
 @hydra.main(config_path="../conf", config_name="wcsac", version_base="1.3")
@@ -89,8 +90,8 @@ def main(cfg: DictConfig) -> dict:
         run_dir=str(run_dir),
         seed=cfg.seed,
         logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="wcsac", project=cfg.logger.project,
-                         resume_frames=_checkpoint_frames(run_dir) if cfg.resume else None),
-        evaluate=lambda n: _summary(evaluate_policy(eval_env, actor, n, d, alpha=cfg.alpha)),
+                         resume_frames=resume_frames(run_dir) if cfg.resume else None),
+        evaluate=lambda n: summary_scalars(evaluate_policy(eval_env, actor, n, d, alpha=cfg.alpha)),
         eval_episodes=cfg.schedule.eval_episodes_during_training,
         extra_state={"eval_env": EnvCheckpoint(eval_env)},  # periodic evaluations advance it
     )
@@ -106,22 +107,6 @@ def main(cfg: DictConfig) -> dict:
                               label=f"{cfg.critic.name} α={cfg.alpha:g}")
     print(format_metrics_table(metrics))
     return metrics
-
-
-def _summary(metrics: dict) -> dict:
-    return per_constraint_scalars({"expected_return": metrics["expected_return"],
-                                   "expected_cost": metrics["expected_cost"],
-                                   **{f"cvar_{a}": v for a, v in metrics["cvar"].items()}})
-
-
-def _checkpoint_frames(run_dir: Path) -> int:
-    try:
-        frames = checkpoint_frames(run_dir)
-    except FileFormatError as err:
-        raise SystemExit(f"Refused: {err}") from None
-    if frames is None:
-        raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
-    return frames
 
 
 if __name__ == "__main__":

@@ -12,9 +12,9 @@ from torchrl_safe.training.builders import (
     build_target_updater,
     episode_cost_limit,
 )
-from torchrl_safe.training.checkpoint import Checkpointer, checkpoint_frames
+from torchrl_safe.training.checkpoint import Checkpointer, checkpoint_frames, resume_frames
 from torchrl_safe.training.config import ConfigError, validate_schedule, validate_wcsac_config
-from torchrl_safe.training.evaluate import build_eval_env, evaluate_policy
+from torchrl_safe.training.evaluate import build_eval_env, evaluate_policy, summary_scalars
 from torchrl_safe.training.off_policy import OffPolicyTrainer, Schedule, sum_losses
 from torchrl_safe.training.run_log import RunLogger
 from torchrl_safe.training.runtime import configure_cpu, keep_freed_memory
@@ -37,7 +37,9 @@ __all__ = [
     "episode_cost_limit",
     "evaluate_policy",
     "keep_freed_memory",
+    "resume_frames",
     "sum_losses",
+    "summary_scalars",
     "validate_schedule",
     "validate_wcsac_config",
 ]

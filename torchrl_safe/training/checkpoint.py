@@ -130,6 +130,17 @@ def checkpoint_frames(run_dir) -> int | None:
     return int(read_checkpoint(path, mmap=True)["header"]["frames"])
 
 
+def resume_frames(run_dir) -> int:
+    """The frame count a ``resume=true`` launch continues from; exits with one line if there is no usable checkpoint."""
+    try:
+        frames = checkpoint_frames(run_dir)
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
+    if frames is None:
+        raise SystemExit(f"resume=true but there is no checkpoint in {run_dir}; run once without resume first.")
+    return frames
+
+
 def maybe_kill_for_test(frames: int) -> None:
     """SIGKILL this process if the test hook ``TORCHRL_SAFE_TEST_SIGKILL_AT_FRAMES`` <= ``frames``."""
     at = os.environ.get(KILL_ENV)

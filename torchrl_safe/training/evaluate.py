@@ -14,6 +14,7 @@ from torchrl_safe.training.builders import env_overrides
 from torchrl_safe.evaluation import (
     DEFAULT_ALPHAS,
     episode_metrics,
+    per_constraint_scalars,
     plot_cost_distribution,
     run_episodes,
 )
@@ -59,3 +60,10 @@ def evaluate_policy(
 
 
 __all__ = ["build_eval_env", "evaluate_policy"]
+
+
+def summary_scalars(metrics: dict) -> dict:
+    """The periodic-evaluation log row of :func:`evaluate_policy`'s metrics: ER, EC and each CVaR, one column per constraint."""
+    return per_constraint_scalars({"expected_return": metrics["expected_return"],
+                                   "expected_cost": metrics["expected_cost"],
+                                   **{f"cvar_{a}": v for a, v in metrics["cvar"].items()}})
