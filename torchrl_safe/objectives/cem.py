@@ -44,6 +44,7 @@ from torchrl_safe.estimators.knn import (
     knn_kl,
     select_features,
 )
+from torchrl_safe.objectives.lazy_keys import LazyInKeys
 
 #: Table 6.1 (CEM), per env. MEPOL uses the same values without the safety ones.
 TABLE_6_1 = {
@@ -110,7 +111,7 @@ def _under_next(key: NestedKey, name: str) -> NestedKey:
     return t[1] if len(t) == 2 else t[1:]
 
 
-class CEMLoss(LossModule):
+class CEMLoss(LazyInKeys, LossModule):
     r"""CEM's policy loss :math:`-\hat{\mathcal H} + \omega J_g` (eq 6.11-6.12), its cost critic and :math:`\omega`.
 
     Args:
@@ -296,17 +297,6 @@ class CEMLoss(LossModule):
         if self.uses_cost:
             keys.append(k.cost_advantage if self.cost_estimate == "advantage" else k.cost)
         self._in_keys = list(dict.fromkeys(keys))
-
-    @property
-    def in_keys(self):
-        """What :meth:`forward` reads (the actor's inputs and what :meth:`prepare` wrote)."""
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
 
     @property
     def out_keys(self):

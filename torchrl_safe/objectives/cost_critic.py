@@ -50,6 +50,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.modules.functional import functional_network
+from torchrl_safe.objectives.lazy_keys import LazyInKeys
 
 REDUCTIONS = ("mean", "sum", "none")
 _ADAPTER = "torchrl_safe.transforms.SafetyGymnasiumCostAdapter"
@@ -169,7 +170,7 @@ def flatten_rows(loss: LossModule, tensordict: TensorDictBase, owner: str) -> Ro
     return RowBatch(td, batch_size, mask, *weights)
 
 
-class CostCriticLoss(LossModule):
+class CostCriticLoss(LazyInKeys, LossModule):
     """Base class of safety critics (see the module docstring for the contract).
 
     Subclasses implement :meth:`terms` (per-row losses and statistics) and :meth:`risk`, and
@@ -299,16 +300,6 @@ class CostCriticLoss(LossModule):
                  ("next", keys.done), ("next", keys.action)]
             )
         )
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
 
     @property
     def out_keys(self):

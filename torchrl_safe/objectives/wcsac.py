@@ -67,6 +67,7 @@ from torchrl.objectives.utils import ValueEstimators, _vmap_func
 
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.modules.functional import functional_network, functional_tanh_normal_actor
+from torchrl_safe.objectives.lazy_keys import LazyInKeys
 from torchrl_safe.objectives.cost_critic import (
     CostCriticLoss,
     ExpectedCostLoss,
@@ -94,7 +95,7 @@ def _inverse_softplus(x: float) -> float:
     return x + math.log(-math.expm1(-x))
 
 
-class WCSACLoss(LossModule):
+class WCSACLoss(LazyInKeys, LossModule):
     r"""Worst-Case SAC: SAC with a Lagrangian constraint on :math:`\Gamma(s, a, \alpha)` (Algorithm 1-2).
 
     Losses: actor eq 3.13, reward critics eq 2.8, the cost critic's own (eq 2.7, 3.7-3.10 or 4.3),
@@ -394,16 +395,6 @@ class WCSACLoss(LossModule):
 
     def _extra_out_keys(self) -> list:
         return []
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
 
     @property
     def out_keys(self):
