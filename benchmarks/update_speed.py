@@ -7,8 +7,10 @@ updater (``build_target_updater``). Its twin (:class:`HandwrittenWCSAC`) compute
 losses with plain tensors and lists of weights (separate twin critics, one backward, the same
 fused Adam groups, ``torch._foreach_lerp_`` for Polyak averaging).
 
-Configurations and implementations are measured interleaved, ``--repeats`` times, and the
-table shows medians. Targets: ours / twin >= 0.9 for each algorithm; the IQN step at most
+Each repeat times every configuration's two implementations back to back, in a shuffled order,
+and the table shows the median of these paired ours/twin ratios (with their quartiles) and the median
+rates. By default the clock is this process's CPU time (``--clock cpu``), which other processes on a
+shared machine disturb far less than wall time. Targets: ours / twin >= 0.9 for each algorithm; the IQN step at most
 1.3x the GS step. WCSAC-IQN is the recipes' critic (one fraction draw per update); IQN-per-row
 draws fresh fractions for every batch row, as the published code does.
 
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import random
 import statistics
 import time
 
@@ -277,13 +280,18 @@ CONFIGS = {
 }
 
 
-def _rate(impl, batches, n):
+def _rate(impl, batches, n, clock=time.perf_counter):
     for i in range(3):
         impl.update(batches[i % len(batches)])
-    start = time.perf_counter()
+    start = clock()
     for i in range(n):
         impl.update(batches[i % len(batches)])
-    return n / (time.perf_counter() - start)
+    return n / (clock() - start)
+
+
+def _quartiles(values):
+    q = statistics.quantiles(values, n=4, method="inclusive") if len(values) > 1 else [values[0]] * 3
+    return q[0], q[2]
 
 
 def main():
@@ -295,7 +303,10 @@ def main():
     parser.add_argument("--act", type=int, default=2)
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    parser.add_argument("--clock", choices=("cpu", "wall"), default="cpu",
+                        help="cpu: this process's CPU time (robust to other processes on a shared machine); wall")
     args = parser.parse_args()
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     if args.threads:
         torch.set_num_threads(args.threads)
     keep_freed_memory()  # as the recipes do; process-wide, so both implementations get it
@@ -308,19 +319,31 @@ def main():
         critic = cfg.pop("critic")
         impls[(name, "ours")] = OursWCSAC(critic, args.obs, args.act, hidden, **cfg)
         impls[(name, "twin")] = HandwrittenWCSAC(critic, args.obs, args.act, hidden, **cfg)
+    # Each repeat times every algorithm's two implementations back to back (in alternating order), so
+    # a ratio compares blocks run seconds apart; the table gives the median of these paired ratios
+    # and their quartiles, and the median rates.
     rates = {k: [] for k in impls}
+    ratios = {name: [] for name in CONFIGS}
+    rng = random.Random(0)
     for rep in range(args.repeats):
-        order = list(impls) if rep % 2 == 0 else list(reversed(list(impls)))
-        for key in order:
-            rates[key].append(_rate(impls[key], batches, args.updates))
+        names = list(CONFIGS)
+        rng.shuffle(names)
+        for name in names:
+            pair = ["ours", "twin"] if rng.random() < 0.5 else ["twin", "ours"]
+            got = {who: _rate(impls[(name, who)], batches, args.updates, clock) for who in pair}
+            for who, rate in got.items():
+                rates[(name, who)].append(rate)
+            ratios[name].append(got["ours"] / got["twin"])
     med = {k: statistics.median(v) for k, v in rates.items()}
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, batch {args.batch}, "
-          f"obs {args.obs}, act {args.act}, hidden 2x{args.hidden}, {args.repeats} repeats x {args.updates} updates")
-    print(f"{'algorithm':<11} {'ours upd/s':>11} {'twin upd/s':>11} {'ours/twin':>10} {'target':>7}")
+          f"obs {args.obs}, act {args.act}, hidden 2x{args.hidden}, {args.repeats} repeats x {args.updates} updates, "
+          f"{args.clock} clock")
+    print(f"{'algorithm':<11} {'ours upd/s':>11} {'twin upd/s':>11} {'ours/twin':>10} {'quartiles':>11} {'target':>7}")
     for name in CONFIGS:
-        ours, twin = med[(name, "ours")], med[(name, "twin")]
-        ratio = ours / twin
-        print(f"{name:<11} {ours:>11.1f} {twin:>11.1f} {ratio:>10.2f} {'ok' if ratio >= 0.9 else 'MISS':>7}")
+        ratio = statistics.median(ratios[name])
+        lo, hi = _quartiles(ratios[name])
+        print(f"{name:<11} {med[(name, 'ours')]:>11.1f} {med[(name, 'twin')]:>11.1f} {ratio:>10.2f} "
+              f"{lo:>5.2f}-{hi:<5.2f} {'ok' if ratio >= 0.9 else 'MISS':>7}")
     step = {k: 1.0 / v for k, v in med.items()}
     for iqn in ("WCSAC-IQN", "IQN-per-row"):
         ours = step[(iqn, "ours")] / step[("WCSAC-GS", "ours")]

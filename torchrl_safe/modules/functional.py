@@ -111,9 +111,17 @@ def _compile(module: nn.Module, prefix: tuple) -> tuple[Fn, list[tuple]] | None:
     if compile_hook is not None and type(module).__module__.startswith("torchrl_safe."):
         compile_hook = module.compile_functional
         return compile_hook(prefix)
+    activation = _ACTIVATIONS.get(type(module))
+    if activation is not None and not getattr(module, "inplace", False):
+        return (lambda params, x: activation(x)), []
     if next(iter(module.parameters(recurse=True)), None) is None and next(iter(module.buffers()), None) is None:
         return (lambda params, *inputs: module(*inputs)), []
     return None
+
+
+# Parameter-free activations by exact class, called as their tensor functions: the same numbers without
+# ``nn.Module.__call__`` (about 2 us a call on this CPU, eight calls per layer stack and update).
+_ACTIVATIONS = {nn.ReLU: torch.relu, nn.Tanh: torch.tanh, nn.Sigmoid: torch.sigmoid}
 
 
 class FunctionalNetwork:
@@ -173,13 +181,18 @@ def tanh_normal_rsample(loc: torch.Tensor, scale: torch.Tensor, low: torch.Tenso
     summed over the action dimension (the change of variables through tanh and the rescale).
     Returns ``(action, log_prob)`` with ``log_prob`` shaped ``[*B, 1]``.
     """
+    half = (high - low) / 2
+    return _tanh_normal_rsample(loc, scale, half, (high + low) / 2, half.log().sum() + _HALF_LOG_2PI * loc.shape[-1])
+
+
+def _tanh_normal_rsample(loc, scale, half, mid, log_const):
+    """:func:`tanh_normal_rsample` given ``half = (high-low)/2``, ``mid = (high+low)/2`` and
+    ``log_const = sum(log half) + D log sqrt(2 pi)`` (constants a compiled actor computes once)."""
     eps = torch.randn_like(loc)
     u = loc + scale * eps
-    half = (high - low) / 2
-    action = torch.tanh(u) * half + (high + low) / 2
-    log_normal = -0.5 * eps.pow(2) - scale.log() - _HALF_LOG_2PI
-    log_det = 2.0 * (_LOG_2 - u - nn.functional.softplus(-2.0 * u)) + half.log()
-    log_prob = (log_normal - log_det).sum(-1, keepdim=True)
+    action = torch.tanh(u) * half + mid
+    log_prob = -(0.5 * eps.pow(2) + scale.log() + 2.0 * (_LOG_2 - u - nn.functional.softplus(-2.0 * u))).sum(
+        -1, keepdim=True) - log_const
     return action, log_prob
 
 
@@ -192,13 +205,21 @@ class FunctionalTanhNormalActor:
         self.high = high
         self.in_key = in_key
         self.paths = net.paths
+        self._consts: dict = {}  # (dtype, device, action dim) -> the bounds' constants of the log-density
 
     def params(self, params, detach: bool = False):
         return self.net.params(params, detach)
 
     def __call__(self, plist, observation: torch.Tensor):
         loc, scale = self.net(plist, observation)
-        return tanh_normal_rsample(loc, scale, self.low.to(loc), self.high.to(loc))
+        key = (loc.dtype, loc.device, loc.shape[-1])
+        consts = self._consts.get(key)
+        if consts is None:
+            low, high = self.low.to(loc), self.high.to(loc)
+            half = ((high - low) / 2).expand(loc.shape[-1:])
+            consts = (half, ((high + low) / 2).expand(loc.shape[-1:]), half.log().sum() + _HALF_LOG_2PI * loc.shape[-1])
+            self._consts[key] = consts
+        return _tanh_normal_rsample(loc, scale, *consts)
 
 
 def _default(cls, name):
