@@ -318,3 +318,30 @@ def test_reset_parameters_and_from_stateful_net(kind):
     assert all((p == 0).all() for p in loss.cost_critic.cost_network_params.values(True, True))
     loss.load_state_dict(before)
     assert all(torch.equal(v, loss.state_dict()[k]) for k, v in before.items())
+
+
+@pytest.mark.parametrize("act", [nn.ReLU, nn.Tanh, nn.Sigmoid, nn.ELU])
+def test_compiled_activations_match_the_module(act):
+    """Activations run as tensor functions by exact class; others are called as modules: same numbers."""
+    torch.manual_seed(0)
+    net = ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[8, 8], activation_class=act),
+                        in_keys=["observation", "action"])
+    fn = functional_network(net)
+    obs, act_ = torch.randn(5, OBS), torch.randn(5, ACT)
+    ref = net(TensorDict({"observation": obs, "action": act_}, [5]))["state_action_value"]
+    out = fn(fn.params(TensorDict.from_module(net)), obs, act_)
+    assert torch.equal(out, ref)
+
+
+def test_activation_subclass_keeps_its_own_forward():
+    class LeakyRelu(nn.ReLU):
+        def forward(self, x):
+            return torch.nn.functional.leaky_relu(x, 0.5)
+
+    torch.manual_seed(0)
+    net = ValueOperator(MLP(in_features=OBS + ACT, out_features=1, num_cells=[8], activation_class=LeakyRelu),
+                        in_keys=["observation", "action"])
+    fn = functional_network(net)
+    obs, act_ = -torch.rand(5, OBS), -torch.rand(5, ACT)
+    ref = net(TensorDict({"observation": obs, "action": act_}, [5]))["state_action_value"]
+    assert torch.equal(fn(fn.params(TensorDict.from_module(net)), obs, act_), ref)
