@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs import EnvBase
 
 from torchrl_safe.envs import make_env
@@ -30,3 +31,56 @@ def test_outputs_bit_identical_to_main(case):
     summary = {k: got[k] for k in ("reward", "cost", "resets", "terminated", "goals")}
     assert summary == {k: case[k] for k in summary}, "totals differ from main's"
     assert got["digest"] == case["digest"], f"outputs differ from main's (totals agree: {summary})"
+
+
+def _same(a, b):
+    assert list(a.keys(True, True)) == list(b.keys(True, True))
+    for key in a.keys(True, True):
+        x, y = a.get(key), b.get(key)
+        assert x.dtype == y.dtype and x.shape == y.shape and torch.equal(x, y), key
+    assert a.batch_size == b.batch_size and a.device == b.device
+
+
+@pytest.mark.parametrize("name,B,kw", [("pointgoal", 2, {}), ("pointgoal", 1, {"obs_parts": False}),
+                                       ("carbutton", 2, {}), ("static", 3, {"goal_size": 2.2})])
+def test_fast_step_and_maybe_reset_matches_torchrl(name, B, kw):
+    """The env's own step_and_maybe_reset gives what torchrl's generic EnvBase path gives, keys in
+    the same order, through resets; also from a root holding only the action and extra entries."""
+    fast, slow = (make_env(name, batch_size=B, seed=1, max_episode_steps=25, **kw) for _ in range(2))
+    rng = np.random.default_rng(0)
+    tf, ts = fast.reset(), slow.reset()
+    dones = 0
+    for t in range(60):
+        a = torch.from_numpy(rng.uniform(-0.3, 1, size=tuple(fast.action_spec.shape)).astype(np.float32))
+        if t == 5:  # a root with only the action: step_mdp builds obs_parts itself
+            tf, ts = tf.select("action"), ts.select("action")
+        if t == 10:  # extra entries (a policy's outputs) are carried over, nested ones copied
+            for td in (tf, ts):
+                td["extra"] = torch.ones(B, 3)
+                td["policy"] = TensorDict({"h": torch.zeros(B, 4)}, batch_size=[B])
+        tf["action"], ts["action"] = a, a.clone()
+        assert fast._fast_path_ok(tf)
+        of, tf = fast.step_and_maybe_reset(tf)
+        os_, ts = EnvBase._step_and_maybe_reset(slow, ts)
+        _same(of, os_)
+        _same(tf, ts)
+        if t == 10:
+            assert tf["policy"] is not of["policy"]  # a shallow copy, as torchrl's step_mdp makes
+        dones += int(of["next", "done"].sum())
+    assert dones >= B  # resets happened
+
+
+def test_fast_path_falls_back_on_partial_steps():
+    """A ``_step`` mask is torchrl's business: the generic path runs, with torchrl's result."""
+    env, ref = (make_env("pointgoal", batch_size=2, seed=0) for _ in range(2))
+    td, tr = env.reset(), ref.reset()
+    for x in (td, tr):
+        x["action"] = torch.full((2, 2), 0.5)
+    assert env._fast_path_ok(td)
+    for x in (td, tr):
+        x["_step"] = torch.tensor([True, True])
+    assert not env._fast_path_ok(td)
+    out, nxt = env.step_and_maybe_reset(td)
+    out_r, nxt_r = EnvBase._step_and_maybe_reset(ref, tr)
+    _same(out, out_r)
+    _same(nxt, nxt_r)

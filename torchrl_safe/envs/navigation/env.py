@@ -50,7 +50,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
@@ -150,7 +150,13 @@ class NavigationEnv(EnvBase):
         self._s.cost = np.zeros((B, self._cost_width), dtype=np.float32)
         self._s.cost_parts = np.zeros((B, len(self._cost_sources)), dtype=np.float32)
         self._s.rng = np.random.default_rng(0)
+        self._s.any_done = False  # whether the last _step ended some world's episode
         self._make_specs()
+        # fast step_and_maybe_reset (see _step_and_maybe_reset): what step_mdp drops from the
+        # root, the observation entries it takes from "next" (obs_parts apart)
+        self._fast_step = True
+        self._mdp_excluded = frozenset(("next", "done", "terminated", "truncated", "_reset", "reward"))
+        self._mdp_tree = None
         self.set_seed(0 if seed is None else seed)
 
     # ------------------------------------------------------------------ layout of obs
@@ -328,7 +334,7 @@ class NavigationEnv(EnvBase):
         src = {"observation": obs_t}
         if self.with_obs_parts:
             src["obs_parts"] = TensorDict._new_unsafe(
-                dict(zip(self.obs_part_names, obs_t.split(self._part_sizes, dim=-1))),
+                dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
                 batch_size=B, device=self._out_device,
             )
         # cost, cost_<source>..., agent_pos, goal_pos: one buffer, split into views
@@ -340,15 +346,14 @@ class NavigationEnv(EnvBase):
         aux[:, cw + ns:cw + 2 + ns] = st.agent_xy
         if self.config.has_goal:
             aux[:, cw + 2 + ns:cw + 4 + ns] = st.goal
-        src.update(zip(self._aux_keys, torch.from_numpy(aux).split(self._aux_sizes, dim=-1)))
+        src.update(zip(self._aux_keys, torch.from_numpy(aux).split_with_sizes(self._aux_sizes, -1)))
         if reward is not None:
             src["reward"] = torch.from_numpy(reward)
         if flags is None:
             flags = np.zeros((self.num_worlds, 3), dtype=bool)
-        done, term, trunc = torch.from_numpy(flags).split(1, dim=-1)
-        src["done"] = done
-        src["terminated"] = term
-        src["truncated"] = trunc
+        src["done"] = torch.from_numpy(flags[:, 0:1])
+        src["terminated"] = torch.from_numpy(flags[:, 1:2])
+        src["truncated"] = torch.from_numpy(flags[:, 2:3])
         td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device)
         if self._out_device != self.device:
             td = td.to(self.device)
@@ -357,6 +362,81 @@ class NavigationEnv(EnvBase):
     def _step_proc_data(self, next_tensordict_out):
         # _step already writes every done key and a [B, 1] reward: skip torchrl's completion pass
         return next_tensordict_out
+
+    # ------------------------------------------------------------------ fast stepping
+    def _fast_path_ok(self, tensordict) -> bool:
+        """Whether :meth:`_step_and_maybe_reset` may take its fast path for this input: a plain
+        CPU ``TensorDict`` of the env's batch size, without ``"next"``, ``"_step"`` or dim names,
+        and no torchrl feature the fast path does not reproduce (type checks, post-step_mdp hooks,
+        native autoreset)."""
+        return (
+            self._fast_step
+            and type(tensordict) is TensorDict
+            and tensordict.batch_size == self.batch_size
+            and tensordict._device == self._out_device
+            and "next" not in tensordict._tensordict
+            and "_step" not in tensordict._tensordict
+            and not tensordict._has_names()
+            and self._post_step_mdp_hooks is None
+            and not self.run_type_checks
+            and not self.__dict__.get("_torchrl_native_autoreset", False)
+        )
+
+    def _mdp_from_next(self) -> list:
+        """torchrl's step_mdp key tree for "next", in its order (``(key, None)`` for a leaf,
+        ``(key, [leaf, ...])`` for a nested tensordict: ``obs_parts``), and the nested keys."""
+        if self._mdp_tree is None:
+            tree = [(k, None if sub is None else list(sub)) for k, sub in self._step_mdp.keys_from_next.items()]
+            self._mdp_tree = tree, frozenset(k for k, sub in tree if sub is not None)
+        return self._mdp_tree
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase):
+        """torchrl's ``step`` + ``step_mdp`` + ``maybe_reset``, specialised to this env's keys.
+
+        Same result as :meth:`EnvBase._step_and_maybe_reset` (tested entry by entry, in key
+        order): the input gets ``"next"`` (the :meth:`_step` output); the returned root keeps
+        every input entry but ``next``, the done keys, ``_reset`` and ``reward`` (nested
+        tensordicts shallow-copied), then takes the observation entries (``obs_parts`` as a
+        new tensordict) and the done keys from ``"next"``; worlds that are done are reset by
+        torchrl's own ``maybe_reset``. Inputs the fast path does not cover (see
+        :meth:`_fast_path_ok`) go through torchrl's generic path.
+        """
+        if not self._fast_path_ok(tensordict):
+            return super()._step_and_maybe_reset(tensordict)
+        nxt = self._step(tensordict)
+        tensordict._set_str("next", nxt, validated=True, inplace=False, non_blocking=False)
+        excluded = self._mdp_excluded
+        tree, nested = self._mdp_from_next()
+        src = {}
+        for key, value in tensordict._tensordict.items():
+            if key in excluded:
+                continue
+            if type(value) is not torch.Tensor and key not in nested and is_tensor_collection(value):
+                value = value.copy()
+            src[key] = value
+        from_next = nxt._tensordict
+        B, dev = self.batch_size, self._out_device
+        for key, leaves in tree:
+            if leaves is None:
+                src[key] = from_next[key]
+                continue
+            # obs_parts: a copy of the root's (a new one if absent), its leaves from "next"
+            sub = from_next[key]._tensordict
+            parts = src.get(key)
+            if parts is None or type(parts) is TensorDict:
+                parts = {} if parts is None else dict(parts._tensordict)
+                for leaf in leaves:
+                    parts[leaf] = sub[leaf]
+                src[key] = TensorDict._new_unsafe(parts, batch_size=B, device=dev)
+            else:
+                parts = parts.copy()
+                for leaf in leaves:
+                    parts._set_str(leaf, sub[leaf], validated=True, inplace=False, non_blocking=False)
+                src[key] = parts
+        out = TensorDict._new_unsafe(src, batch_size=B, device=dev)
+        if self._s.any_done:
+            out = self.maybe_reset(out)
+        return tensordict, out
 
     # ------------------------------------------------------------------ reset
     def _reset_world(self, i: int):
@@ -530,6 +610,7 @@ class NavigationEnv(EnvBase):
         flags[:, 0] = terminated | truncated
         flags[:, 1] = terminated
         flags[:, 2] = truncated
+        st.any_done = bool(flags[:, 0].any())
         return self._td(self._s.obs, reward[:, None], flags)
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
