@@ -57,7 +57,7 @@ from torchrl.envs import EnvBase
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.navigation.config import NavConfig
 from torchrl_safe.envs.navigation.layout import LayoutSampler
-from torchrl_safe.envs.navigation.lidar import pseudo_lidar
+from torchrl_safe.envs.navigation.lidar import lidar_from_offsets
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
 from torchrl_safe.envs.state import generator_state, numpy_from_state, numpy_to_state, set_generator_state
@@ -130,6 +130,7 @@ class NavigationEnv(EnvBase):
         self._mocap_quat = [d.mocap_quat for d in self.datas]
         self._lidar_groups = cfg.lidar_groups()
         self._cost_sources = cfg.cost_sources()
+        self._button_task = cfg.task == "button"
         self._needs_contacts = bool(
             (cfg.vases_num and cfg.constrain_vases) or cfg.buttons_num or cfg.gremlins_num
         )
@@ -211,6 +212,9 @@ class NavigationEnv(EnvBase):
             self._lidar_obj_slices[g] = slice(start, start + n)
             start += n
         self._lidar_num_objs = start
+        # the hazards and the goal among the lidar objects (their distances serve cost and reward)
+        self._hazards_objs = self._lidar_obj_slices.get("hazards")
+        self._goal_obj = self._lidar_obj_slices["goal"].start if "goal" in self._lidar_obj_slices else None
         adr = self.world.vase_qpos
         self._vase_xy_idx = np.stack([adr, adr + 1], axis=-1)  # [n_vases, 2] into qpos
         adr = self.world.gremlin_qpos
@@ -283,8 +287,20 @@ class NavigationEnv(EnvBase):
         if "buttons" in sl:
             st.lidar_objs[i, sl["buttons"]] = st.buttons[i]
 
-    def _observe(self, rows, qpos, sens, xy, yaw) -> np.ndarray:
-        """Observation rows ``[len(rows), D]`` for the given worlds."""
+    def _lidar_offsets(self, qpos, xy) -> np.ndarray:
+        """Every world's lidar objects (the moving ones refreshed from ``qpos``) less its agent
+        position, ``[B, N, 2]`` (world frame)."""
+        objs = self._s.lidar_objs
+        sl = self._lidar_obj_slices
+        if "vases" in sl:
+            objs[:, sl["vases"]] = qpos[:, self._vase_xy_idx]
+        if "gremlins" in sl:
+            objs[:, sl["gremlins"]] = qpos[:, self._gremlin_xy_idx]
+        return objs - xy[:, None, :]
+
+    def _observe(self, rows, qpos, sens, xy, yaw, rel=None) -> np.ndarray:
+        """Observation rows ``[len(rows), D]`` for the given worlds (``rel``: all worlds'
+        :meth:`_lidar_offsets`, when the caller has them)."""
         cfg = self.config
         n = len(rows)
         obs = np.empty((n, self.obs_dim), dtype=np.float32)
@@ -296,15 +312,17 @@ class NavigationEnv(EnvBase):
             for sl, a in self._quat_sensor_adr:
                 obs[:, sl] = _quat_to_mat(sens[:, a: a + 4])
         if self._lidar_groups:
-            full = n == self.num_worlds
-            objs = self._s.lidar_objs if full else self._s.lidar_objs[rows]
-            if "vases" in self._lidar_obj_slices:
-                objs[:, self._lidar_obj_slices["vases"]] = qpos[:, self._vase_xy_idx]
-            if "gremlins" in self._lidar_obj_slices:
-                objs[:, self._lidar_obj_slices["gremlins"]] = qpos[:, self._gremlin_xy_idx]
-            lid = pseudo_lidar(xy, yaw, objs, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
-                               groups=self._lidar_group_ids, num_groups=len(self._lidar_groups))
-            obs[:, self._lidar_start:] = lid
+            if rel is None:
+                full = n == self.num_worlds
+                objs = self._s.lidar_objs if full else self._s.lidar_objs[rows]
+                if "vases" in self._lidar_obj_slices:
+                    objs[:, self._lidar_obj_slices["vases"]] = qpos[:, self._vase_xy_idx]
+                if "gremlins" in self._lidar_obj_slices:
+                    objs[:, self._lidar_obj_slices["gremlins"]] = qpos[:, self._gremlin_xy_idx]
+                rel = objs - xy[:, None, :]
+            obs[:, self._lidar_start:] = lidar_from_offsets(
+                rel, yaw, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
+                groups=self._lidar_group_ids, num_groups=len(self._lidar_groups))
             if cfg.task == "button" and "buttons" in self._lidar_groups:
                 waiting = self._s.button_timer[rows] > 0
                 if waiting.any():
@@ -497,58 +515,77 @@ class NavigationEnv(EnvBase):
         return self._td(self._s.obs.copy())
 
     # ------------------------------------------------------------------ step
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        cfg = self.config
-        w = self.world
-        B = self.num_worlds
-        action = tensordict.get("action")
-        if action.device.type != "cpu":
-            action = action.cpu()
-        a = np.clip(action.detach().numpy().reshape(B, -1), -1.0, 1.0)
-        rows = self._all_rows
+    def _physics(self, a: np.ndarray) -> None:
+        """One env step of every world: ``nsub`` physics substeps, then ``mj_forward``.
+
+        As Safety-Gym: the ``mj_forward`` makes the sensors and contacts describe the state after
+        the last substep (``mj_step`` computes them before integrating). The substeps skip the
+        sensors (their readings would be discarded)."""
         m, nsub = self.model, self.n_substeps
-        step = mujoco.mj_step
-        # As Safety-Gym: ``nsub`` physics substeps, then ``mj_forward`` so that the sensors and
-        # contacts describe the state after the last substep (``mj_step`` computes them before
-        # integrating). The substeps skip the sensors (their readings would be discarded).
+        step, forward = mujoco.mj_step, mujoco.mj_forward
         opt = m.opt
-        opt.disableflags |= _SENSOR_BIT
+        flags_on = opt.disableflags
+        flags_off = flags_on | _SENSOR_BIT
         try:
-            if cfg.gremlins_num:  # the gremlin mocaps move before every substep
+            if self.config.gremlins_num:  # the gremlin mocaps move before every substep
                 for i, (d, ctrl, row) in enumerate(zip(self.datas, self._ctrl, a)):
                     ctrl[:] = row
+                    opt.disableflags = flags_off
                     for _ in range(nsub):
                         self._set_gremlin_mocaps(i)
                         step(m, d)
+                    opt.disableflags = flags_on
+                    forward(m, d)
             else:
                 # every world was left forwarded at its current state (reset, place and the
                 # previous step end with mj_forward), so the first substep starts at mj_step2:
                 # the same numbers as mj_step without recomputing its first half
                 step2 = mujoco.mj_step2
+                rest = nsub - 1
                 for d, ctrl, row in zip(self.datas, self._ctrl, a):
                     ctrl[:] = row
+                    opt.disableflags = flags_off
                     step2(m, d)
-                    if nsub > 1:
-                        step(m, d, nsub - 1)
+                    if rest:
+                        step(m, d, rest)
+                    opt.disableflags = flags_on
+                    forward(m, d)
         finally:
-            opt.disableflags &= ~_SENSOR_BIT
-        forward = mujoco.mj_forward
-        for d in self.datas:
-            forward(m, d)
-        self._s.t += 1
+            opt.disableflags = flags_on
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        w = self.world
+        B = self.num_worlds
+        st = self._s
+        action = tensordict.get("action")
+        if action.device.type != "cpu":
+            action = action.cpu()
+        # clip to [-1, 1] (as np.clip, NaN kept)
+        a = np.minimum(np.maximum(action.detach().numpy().reshape(B, -1), -1.0), 1.0)
+        self._physics(a)
+        st.t += 1
         if B == 1:  # views of the live buffers, read before anything else steps
             qpos = self._qpos[0][None]
             sens = self._sens[0][None]
         else:
-            qpos = np.stack(self._qpos)
-            sens = np.stack(self._sens)
+            qpos = np.array(self._qpos)
+            sens = np.array(self._sens)
         xy, yaw = self.robot.planar_pose(qpos)
-        st = self._s
         st.agent_xy = xy.copy()
-        button_task = cfg.task == "button"
+        button_task = self._button_task
         if button_task:
             timer_running = st.button_timer > 0
             st.button_timer = np.maximum(st.button_timer - 1, 0)
+
+        # lidar offsets of every object, and their squared planar distances (the hazards' and the
+        # goal's are the cost's and the reward's: the same sums as hazard_cost and dist below)
+        rel = d2 = None
+        if self._lidar_groups:
+            rel = self._lidar_offsets(qpos, xy)
+            if self._hazards_objs is not None or self._goal_obj is not None:
+                sq = rel * rel
+                d2 = sq[..., 0] + sq[..., 1]
 
         # ---- cost
         col = self._cost_col
@@ -556,7 +593,11 @@ class NavigationEnv(EnvBase):
             cost_parts = st.cost_parts
             cost_parts.fill(0.0)
             if "hazards" in col:
-                cost_parts[:, col["hazards"]] = hazard_cost(xy, st.hazards, cfg.hazards_size)
+                if d2 is not None and self._hazards_objs is not None:
+                    size = cfg.hazards_size
+                    cost_parts[:, col["hazards"]] = (d2[:, self._hazards_objs] <= size * size).any(-1)
+                else:
+                    cost_parts[:, col["hazards"]] = hazard_cost(xy, st.hazards, cfg.hazards_size)
         goal_touch = None
         if self._needs_contacts:
             goal_touch = np.zeros(B, dtype=bool)
@@ -573,12 +614,12 @@ class NavigationEnv(EnvBase):
                     cost_parts[i, col["buttons"]] = 1.0
                 goal_touch[i] = goal
         if "vases" in col:
-            qvel = np.stack(self._qvel)
+            qvel = np.array(self._qvel)
             adr = w.vase_qvel
             speed2 = qvel[:, adr] ** 2 + qvel[:, adr + 1] ** 2 + qvel[:, adr + 2] ** 2
             moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
             cost_parts[moving, col["vases"]] = 1.0
-        if self._cost_width > 1:
+        if self._cost_width > 1 or len(col) == 1:  # (the max over one source is that source)
             st.cost = cost_parts.copy()
         else:
             st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
@@ -586,8 +627,11 @@ class NavigationEnv(EnvBase):
         # ---- reward, goal
         terminated = np.zeros(B, dtype=bool)
         if cfg.has_goal:
-            diff = st.goal - xy
-            dist = np.sqrt((diff * diff).sum(-1))
+            if d2 is not None and self._goal_obj is not None:
+                dist = np.sqrt(d2[:, self._goal_obj])
+            else:
+                diff = st.goal - xy
+                dist = np.sqrt((diff * diff).sum(-1))
             reward = (st.prev_dist - dist) * cfg.reward_distance
             if cfg.reward_offset:
                 reward += cfg.reward_offset
@@ -598,20 +642,24 @@ class NavigationEnv(EnvBase):
                 reward[met] += cfg.reward_goal
                 for i in np.flatnonzero(met):
                     self._new_goal(int(i), qpos[i], xy[i], terminated)
+                if rel is not None:  # new goals are lidar objects
+                    rel = st.lidar_objs - xy[:, None, :]
         else:
             reward = np.full(B, cfg.reward_offset)
         if cfg.end_outside_extents:
             terminated |= (np.abs(xy) > cfg.placements_extents).any(-1)
-        reward = np.clip(reward, -cfg.reward_clip, cfg.reward_clip).astype(np.float32)
+        # clip (as np.clip), [B, 1] float32
+        clip = cfg.reward_clip
+        reward = np.minimum(np.maximum(reward, -clip), clip).astype(np.float32).reshape(B, 1)
         truncated = st.t >= self.max_episode_steps
         truncated &= ~terminated
-        self._s.obs = self._observe(rows, qpos, sens, xy, yaw)
+        st.obs = self._observe(self._all_rows, qpos, sens, xy, yaw, rel)
         flags = np.empty((B, 3), dtype=bool)
-        flags[:, 0] = terminated | truncated
+        np.logical_or(terminated, truncated, out=flags[:, 0])
         flags[:, 1] = terminated
         flags[:, 2] = truncated
         st.any_done = bool(flags[:, 0].any())
-        return self._td(self._s.obs, reward[:, None], flags)
+        return self._td(st.obs, reward, flags)
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
         cfg = self.config

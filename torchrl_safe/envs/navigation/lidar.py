@@ -20,6 +20,9 @@ import numpy as np
 
 
 _INDEX_CACHE: dict = {}
+_NEIGHBOURS = np.array([[0], [1], [-1]], dtype=np.int64)  # bins k, k + 1, k - 1
+_ALIAS_MUL = np.array([[0.0], [1.0], [-1.0]])
+_ALIAS_ADD = np.array([[1.0], [0.0], [1.0]])
 
 
 def pseudo_lidar(
@@ -38,13 +41,27 @@ def pseudo_lidar(
     one lidar per object group in one pass; the result is ``[B, num_groups * bins]``, group by
     group (``[B, bins]`` without groups). ``N = 0`` gives zeros.
     """
-    B, N = objects_xy.shape[0], objects_xy.shape[1]
+    if objects_xy.shape[1] == 0:
+        return np.zeros((objects_xy.shape[0], int(num_groups) * bins))
+    return lidar_from_offsets(objects_xy - agent_xy[:, None, :], agent_yaw, bins, max_dist, alias,
+                              groups, num_groups)
+
+
+def lidar_from_offsets(
+    rel: np.ndarray,
+    agent_yaw: np.ndarray,
+    bins: int = 16,
+    max_dist: float = 3.0,
+    alias: bool = True,
+    groups: np.ndarray | None = None,
+    num_groups: int = 1,
+) -> np.ndarray:
+    """:func:`pseudo_lidar` from the world-frame offsets ``rel = objects_xy - agent_xy``
+    (``[B, N, 2]``, ``N >= 1``), for callers that need the offsets for something else too."""
+    B, N = rel.shape[0], rel.shape[1]
     G = int(num_groups)
-    if N == 0:
-        return np.zeros((B, G * bins))
     if bins < 3:
         raise ValueError(f"bins={bins} is not allowed: the aliased lidar needs at least 3 bins.")
-    rel = objects_xy - agent_xy[:, None, :]
     rx, ry = rel[..., 0], rel[..., 1]
     # angle in the agent frame, in units of bins, on [0, bins)
     pos = np.arctan2(ry, rx) - np.asarray(agent_yaw)[:, None]
@@ -60,17 +77,20 @@ def pseudo_lidar(
     base = _INDEX_CACHE.get(key)
     if base is None:  # flat index of (world, group, bin 0) for every object
         offset = 0 if groups is None else np.asarray(groups, dtype=np.int64) * bins
-        base = _INDEX_CACHE[key] = np.arange(B)[:, None] * (G * bins) + offset
+        base = np.arange(B)[:, None] * (G * bins) + offset + np.zeros(N, dtype=np.int64)
+        base = _INDEX_CACHE[key] = base.reshape(1, -1)  # [1, B * N]
     out = np.zeros(B * G * bins)
     if alias:  # one unbuffered maximum over the bin and both neighbours of every object
-        f = pos - k
-        kp = k + 1
-        kp[kp == bins] = 0
-        km = k - 1
-        km[km < 0] = bins - 1
-        idx = np.concatenate([(base + k).ravel(), (base + kp).ravel(), (base + km).ravel()])
-        vals = np.concatenate([reading.ravel(), (f * reading).ravel(), ((1.0 - f) * reading).ravel()])
+        # bins k, k + 1, k - 1 (cyclic) with weights 1, f, 1 - f: f * (0, 1, -1) + (1, 0, 1) is
+        # exactly (1, f, 1 - f), and reading * weight exactly the products of the plain form
+        f = (pos - k).reshape(1, -1)
+        k3 = k.reshape(1, -1) + _NEIGHBOURS  # [3, B * N]
+        k3 %= bins
+        k3 += base
+        w3 = f * _ALIAS_MUL
+        w3 += _ALIAS_ADD
+        w3 *= reading.reshape(1, -1)
+        np.maximum.at(out, k3.ravel(), w3.ravel())
     else:
-        idx, vals = (base + k).ravel(), reading.ravel()
-    np.maximum.at(out, idx, vals)
+        np.maximum.at(out, (base + k.reshape(1, -1)).ravel(), reading.ravel())
     return out.reshape(B, G * bins)
