@@ -131,6 +131,8 @@ class NavigationEnv(EnvBase):
         self._lidar_groups = cfg.lidar_groups()
         self._cost_sources = cfg.cost_sources()
         self._button_task = cfg.task == "button"
+        self._action_shape = (B, self.model.nu)
+        self._bsize = batch_size  # (EnvBase.batch_size is a property)
         self._needs_contacts = bool(
             (cfg.vases_num and cfg.constrain_vases) or cfg.buttons_num or cfg.gremlins_num
         )
@@ -293,9 +295,9 @@ class NavigationEnv(EnvBase):
         objs = self._s.lidar_objs
         sl = self._lidar_obj_slices
         if "vases" in sl:
-            objs[:, sl["vases"]] = qpos[:, self._vase_xy_idx]
+            objs[:, sl["vases"]] = qpos.take(self._vase_xy_idx, axis=1)
         if "gremlins" in sl:
-            objs[:, sl["gremlins"]] = qpos[:, self._gremlin_xy_idx]
+            objs[:, sl["gremlins"]] = qpos.take(self._gremlin_xy_idx, axis=1)
         return objs - xy[:, None, :]
 
     def _observe(self, rows, qpos, sens, xy, yaw, rel=None) -> np.ndarray:
@@ -346,14 +348,14 @@ class NavigationEnv(EnvBase):
 
     def _td(self, obs, reward=None, flags=None) -> TensorDictBase:
         """The output tensordict. ``flags`` is bool ``[B, 3]``: done, terminated, truncated."""
-        B = self.batch_size
+        B = self._bsize
         st = self._s
         obs_t = torch.from_numpy(obs)
         src = {"observation": obs_t}
         if self.with_obs_parts:
             src["obs_parts"] = TensorDict._new_unsafe(
                 dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
-                batch_size=B, device=self._out_device,
+                batch_size=B, device=self._out_device, nested=False,
             )
         # cost, cost_<source>..., agent_pos, goal_pos: one buffer, split into views
         aux = np.empty((self.num_worlds, self._aux_width), dtype=np.float32)
@@ -372,7 +374,7 @@ class NavigationEnv(EnvBase):
         src["done"] = torch.from_numpy(flags[:, 0:1])
         src["terminated"] = torch.from_numpy(flags[:, 1:2])
         src["truncated"] = torch.from_numpy(flags[:, 2:3])
-        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device)
+        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
         if self._out_device != self.device:
             td = td.to(self.device)
         return td
@@ -390,7 +392,7 @@ class NavigationEnv(EnvBase):
         return (
             self._fast_step
             and type(tensordict) is TensorDict
-            and tensordict.batch_size == self.batch_size
+            and tensordict.batch_size == self._bsize
             and tensordict._device == self._out_device
             and "next" not in tensordict._tensordict
             and "_step" not in tensordict._tensordict
@@ -433,7 +435,7 @@ class NavigationEnv(EnvBase):
                 value = value.copy()
             src[key] = value
         from_next = nxt._tensordict
-        B, dev = self.batch_size, self._out_device
+        B, dev = self._bsize, self._out_device
         for key, leaves in tree:
             if leaves is None:
                 src[key] = from_next[key]
@@ -445,13 +447,13 @@ class NavigationEnv(EnvBase):
                 parts = {} if parts is None else dict(parts._tensordict)
                 for leaf in leaves:
                     parts[leaf] = sub[leaf]
-                src[key] = TensorDict._new_unsafe(parts, batch_size=B, device=dev)
+                src[key] = TensorDict._new_unsafe(parts, batch_size=B, device=dev, nested=False)
             else:
                 parts = parts.copy()
                 for leaf in leaves:
                     parts._set_str(leaf, sub[leaf], validated=True, inplace=False, non_blocking=False)
                 src[key] = parts
-        out = TensorDict._new_unsafe(src, batch_size=B, device=dev)
+        out = TensorDict._new_unsafe(src, batch_size=B, device=dev, nested=False)
         if self._s.any_done:
             out = self.maybe_reset(out)
         return tensordict, out
@@ -542,13 +544,14 @@ class NavigationEnv(EnvBase):
                 # the same numbers as mj_step without recomputing its first half
                 step2 = mujoco.mj_step2
                 rest = nsub - 1
+                opt.disableflags = flags_off
                 for d, ctrl, row in zip(self.datas, self._ctrl, a):
                     ctrl[:] = row
-                    opt.disableflags = flags_off
                     step2(m, d)
                     if rest:
                         step(m, d, rest)
-                    opt.disableflags = flags_on
+                opt.disableflags = flags_on
+                for d in self.datas:
                     forward(m, d)
         finally:
             opt.disableflags = flags_on
@@ -561,8 +564,12 @@ class NavigationEnv(EnvBase):
         action = tensordict.get("action")
         if action.device.type != "cpu":
             action = action.cpu()
-        # clip to [-1, 1] (as np.clip, NaN kept)
-        a = np.minimum(np.maximum(action.detach().numpy().reshape(B, -1), -1.0), 1.0)
+        if action.requires_grad:
+            action = action.detach()
+        a = action.numpy()
+        if a.shape != self._action_shape:
+            a = a.reshape(B, -1)
+        a = np.minimum(np.maximum(a, -1.0), 1.0)  # clipped to [-1, 1] (as np.clip, NaN kept)
         self._physics(a)
         st.t += 1
         if B == 1:  # views of the live buffers, read before anything else steps
