@@ -347,7 +347,7 @@ class NavigationEnv(EnvBase):
         return xy, keep
 
     def _td(self, obs, reward=None, flags=None) -> TensorDictBase:
-        """The output tensordict. ``flags`` is bool ``[B, 3]``: done, terminated, truncated."""
+        """The output tensordict. ``flags`` is bool ``[3, B, 1]``: done, terminated, truncated."""
         B = self._bsize
         st = self._s
         obs_t = torch.from_numpy(obs)
@@ -370,10 +370,10 @@ class NavigationEnv(EnvBase):
         if reward is not None:
             src["reward"] = torch.from_numpy(reward)
         if flags is None:
-            flags = np.zeros((self.num_worlds, 3), dtype=bool)
-        src["done"] = torch.from_numpy(flags[:, 0:1])
-        src["terminated"] = torch.from_numpy(flags[:, 1:2])
-        src["truncated"] = torch.from_numpy(flags[:, 2:3])
+            flags = np.zeros((3, self.num_worlds, 1), dtype=bool)
+        src["done"] = torch.from_numpy(flags[0])
+        src["terminated"] = torch.from_numpy(flags[1])
+        src["truncated"] = torch.from_numpy(flags[2])
         td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
         if self._out_device != self.device:
             td = td.to(self.device)
@@ -632,7 +632,10 @@ class NavigationEnv(EnvBase):
             st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
 
         # ---- reward, goal
-        terminated = np.zeros(B, dtype=bool)
+        # done, terminated, truncated as [3, B, 1] (the output's [B, 1] entries are its rows)
+        flags = np.zeros((3, B, 1), dtype=bool)
+        terminated = flags[1, :, 0]
+        may_end = False  # whether some world may have terminated
         if cfg.has_goal:
             if d2 is not None and self._goal_obj is not None:
                 dist = np.sqrt(d2[:, self._goal_obj])
@@ -646,6 +649,7 @@ class NavigationEnv(EnvBase):
             # the goal button counts whenever it is touched, delay or not (as in Safety-Gym)
             met = goal_touch if button_task else (dist <= cfg.goal_size)
             if met.any():
+                may_end = True
                 reward[met] += cfg.reward_goal
                 for i in np.flatnonzero(met):
                     self._new_goal(int(i), qpos[i], xy[i], terminated)
@@ -654,18 +658,20 @@ class NavigationEnv(EnvBase):
         else:
             reward = np.full(B, cfg.reward_offset)
         if cfg.end_outside_extents:
+            may_end = True
             terminated |= (np.abs(xy) > cfg.placements_extents).any(-1)
         # clip (as np.clip), [B, 1] float32
         clip = cfg.reward_clip
         reward = np.minimum(np.maximum(reward, -clip), clip).astype(np.float32).reshape(B, 1)
-        truncated = st.t >= self.max_episode_steps
-        truncated &= ~terminated
+        truncated = flags[2, :, 0]
+        np.greater_equal(st.t, self.max_episode_steps, out=truncated)
+        if may_end:
+            truncated &= ~terminated
+            np.logical_or(terminated, truncated, out=flags[0, :, 0])
+        else:
+            flags[0] = flags[2]
         st.obs = self._observe(self._all_rows, qpos, sens, xy, yaw, rel)
-        flags = np.empty((B, 3), dtype=bool)
-        np.logical_or(terminated, truncated, out=flags[:, 0])
-        flags[:, 1] = terminated
-        flags[:, 2] = truncated
-        st.any_done = bool(flags[:, 0].any())
+        st.any_done = bool(flags[0].any())
         return self._td(st.obs, reward, flags)
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
