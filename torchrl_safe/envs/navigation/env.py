@@ -6,6 +6,13 @@ One ``MjModel`` is compiled per env (:class:`~.world.World`); each of the B worl
 (lidar, reward, cost, done) is numpy-vectorised across worlds, and the output tensordict is
 built once per step for the whole batch.
 
+Speed (issue 15): the env overrides torchrl's ``_step_and_maybe_reset`` with a path
+specialised to its own keys (the same result as ``EnvBase``'s ``step`` + ``step_mdp`` +
+``maybe_reset``, entry by entry and in key order; anything unusual in the input goes through
+torchrl's generic path), and the lidar offsets of every object are computed once per step and
+shared by the hazard cost and the goal distance. Outputs are bit-identical to the code before
+this work (``tests/test_nav_speed_identity.py``).
+
 Output entries (``[B, ...]``; all in the specs):
 
 * ``observation`` (float32 ``[B, D]``): the robot sensors, then one lidar per observed group,
