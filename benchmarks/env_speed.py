@@ -13,7 +13,10 @@ For each env and batch size B, three numbers are measured in the same run:
 * ``floor``: torchrl's own ``EnvBase`` floor, a trivial native env (one sphere on a slide
   joint, one ``mj_step`` per env step, observation/cost/reward/done entries of the same shapes,
   output built as a plain ``TensorDict``) stepped the same way, in the same run;
-  ``x floor`` = env time per step / floor time per step (the issue's B = 1 target: <= 1.3);
+  ``x floor`` = env time per step / floor time per step (the issue's B = 1 target: <= 1.3).
+  The floor goes through torchrl's generic ``step`` + ``step_mdp`` + ``maybe_reset``; the
+  navigation env has its own specialised ``_step_and_maybe_reset`` (same result, see
+  ``tests/test_nav_speed_identity.py``), so ``x floor`` compares it with stock torchrl;
 * ``pointgoal -obs_parts``: the same env without the ``("obs_parts", ...)`` entries;
 * ``reset``: milliseconds of a full ``env.reset()`` of all B worlds, and per world.
 

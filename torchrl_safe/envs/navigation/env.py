@@ -569,7 +569,7 @@ class NavigationEnv(EnvBase):
         B = self.num_worlds
         st = self._s
         action = tensordict.get("action")
-        if action.device.type != "cpu":
+        if not action.is_cpu:
             action = action.cpu()
         if action.requires_grad:
             action = action.detach()
