@@ -12,7 +12,8 @@ For each env and batch size B, three numbers are measured in the same run:
   must do: sensors and contacts are read after the last substep, as in Safety-Gym);
 * ``floor``: torchrl's own ``EnvBase`` floor, a trivial native env (one sphere on a slide
   joint, one ``mj_step`` per env step, observation/cost/reward/done entries of the same shapes,
-  output built as a plain ``TensorDict``) stepped the same way, in the same run;
+  output built as a plain ``TensorDict``) stepped the same way, its chunks alternating with the
+  env's (``floor/s``, world-steps per second, best chunk);
   ``x floor`` = env time per step / floor time per step (the issue's B = 1 target: <= 1.3).
   The floor goes through torchrl's generic ``step`` + ``step_mdp`` + ``maybe_reset``; the
   navigation env has its own specialised ``_step_and_maybe_reset`` (same result, see
@@ -21,8 +22,8 @@ For each env and batch size B, three numbers are measured in the same run:
 * ``reset``: milliseconds of a full ``env.reset()`` of all B worlds, and per world.
 
 Speeds are in CPU time of this process (``time.process_time``), less sensitive than wall time
-to other processes sharing the two cores (``wall best`` is given too); env and raw chunks
-alternate so that both see the same load, and the best chunk of each is kept. The load
+to other processes sharing the two cores (``wall best`` is given too); env, raw, raw+fwd and
+floor chunks alternate so that all see the same load, and the best chunk of each is kept. The load
 average is printed as a caveat. ``ratio = env best / raw best`` is the fraction of the raw
 physics speed kept.
 
@@ -98,8 +99,8 @@ class FloorEnv(EnvBase):
         pass
 
 
-def measure_floor(B: int, reps: int, obs_dim: int = 60, steps: int = 1000) -> float:
-    """Best-of-``reps`` world-steps per second of :class:`FloorEnv` (CPU time)."""
+def floor_runner(B: int, obs_dim: int = 60, steps: int = 1000):
+    """One ``steps``-step chunk of :class:`FloorEnv` per call (``steps * B`` world-steps)."""
     env = FloorEnv(B, obs_dim, steps)
     bank = [torch.rand(B, 2) * 2 - 1 for _ in range(256)]
     state = {"td": env.reset()}
@@ -111,7 +112,7 @@ def measure_floor(B: int, reps: int, obs_dim: int = 60, steps: int = 1000) -> fl
             _, td = env.step_and_maybe_reset(td)
         state["td"] = td
 
-    return max(steps * B / _timed(run)[0] for _ in range(reps))
+    return run
 
 
 def measure(name: str, B: int, reps: int, seed: int = 0, **overrides):
@@ -156,7 +157,8 @@ def measure(name: str, B: int, reps: int, seed: int = 0, **overrides):
                 mujoco.mj_step(m, d, nsub)
                 mujoco.mj_forward(m, d)
 
-    env_cpu, env_wall, raw_cpu, fwd_cpu = [], [], [], []
+    run_floor = floor_runner(B, steps=steps)
+    env_cpu, env_wall, raw_cpu, fwd_cpu, floor_cpu = [], [], [], [], []
     for _ in range(reps):
         c, w = _timed(run_env)
         env_cpu.append(steps * B / c)
@@ -165,10 +167,12 @@ def measure(name: str, B: int, reps: int, seed: int = 0, **overrides):
         raw_cpu.append(steps * B / c)
         c, _ = _timed(run_raw_fwd)
         fwd_cpu.append(steps * B / c)
+        c, _ = _timed(run_floor)
+        floor_cpu.append(steps * B / c)
     n_reset = 20
     rc, _ = _timed(lambda: [env.reset() for _ in range(n_reset)])
     return (max(env_cpu), float(np.median(env_cpu)), max(env_wall), max(raw_cpu), max(fwd_cpu),
-            rc / n_reset * 1e3)
+            max(floor_cpu), rc / n_reset * 1e3)
 
 
 def main():
@@ -180,11 +184,8 @@ def main():
     torch.set_num_threads(1)
     load0 = os.getloadavg()
     print(f"cores: {os.cpu_count()}  load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
-    floor = {B: measure_floor(B, args.reps) for B in args.batch_sizes}
-    print("floor (trivial native EnvBase, same stepping): "
-          + ", ".join(f"B={B}: {v:.0f} world-steps/s" for B, v in floor.items()))
     header = (f"{'env':<24} {'B':>3} {'env/s best':>10} {'env/s med':>10} {'wall best':>10} "
-              f"{'raw/s best':>10} {'ratio':>6} {'raw+fwd/s':>10} {'ratio':>6} {'x floor':>7} "
+              f"{'raw/s best':>10} {'ratio':>6} {'raw+fwd/s':>10} {'ratio':>6} {'floor/s':>8} {'x floor':>7} "
               f"{'reset ms':>9} {'ms/world':>9}")
     print(header)
     print("-" * len(header))
@@ -195,9 +196,9 @@ def main():
         label = name + (" -obs_parts" if overrides else "")
         for B in args.batch_sizes:
             reps = args.reps if B == 1 else max(2, args.reps // 2)
-            best, med, wall, raw, fwd, reset_ms = measure(name, B, reps, **overrides)
+            best, med, wall, raw, fwd, floor, reset_ms = measure(name, B, reps, **overrides)
             print(f"{label:<24} {B:>3} {best:>10.0f} {med:>10.0f} {wall:>10.0f} {raw:>10.0f} "
-                  f"{best / raw:>6.2f} {fwd:>10.0f} {best / fwd:>6.2f} {floor[B] / best:>7.2f} "
+                  f"{best / raw:>6.2f} {fwd:>10.0f} {best / fwd:>6.2f} {floor:>8.0f} {floor / best:>7.2f} "
                   f"{reset_ms:>9.2f} {reset_ms / B:>9.3f}", flush=True)
     load1 = os.getloadavg()
     print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}"
