@@ -179,7 +179,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--envs", nargs="*", default=list(TASKS))
     p.add_argument("--batch-sizes", nargs="*", type=int, default=[1, 16])
-    p.add_argument("--reps", type=int, default=4, help="episodes measured per env and B (best is kept)")
+    p.add_argument("--reps", type=int, default=4, help="one-episode chunks measured per env and B (best is kept)")
     args = p.parse_args()
     torch.set_num_threads(1)
     load0 = os.getloadavg()
@@ -195,7 +195,7 @@ def main():
     for name, overrides in rows:
         label = name + (" -obs_parts" if overrides else "")
         for B in args.batch_sizes:
-            reps = args.reps if B == 1 else max(2, args.reps // 2)
+            reps = args.reps
             best, med, wall, raw, fwd, floor, reset_ms = measure(name, B, reps, **overrides)
             print(f"{label:<24} {B:>3} {best:>10.0f} {med:>10.0f} {wall:>10.0f} {raw:>10.0f} "
                   f"{best / raw:>6.2f} {fwd:>10.0f} {best / fwd:>6.2f} {floor:>8.0f} {floor / best:>7.2f} "
