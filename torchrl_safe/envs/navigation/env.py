@@ -64,7 +64,7 @@ from torchrl.envs import EnvBase
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.navigation.config import NavConfig
 from torchrl_safe.envs.navigation.layout import LayoutSampler
-from torchrl_safe.envs.navigation.lidar import lidar_from_offsets
+from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_index_base
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
 from torchrl_safe.envs.state import generator_state, numpy_from_state, numpy_to_state, set_generator_state
@@ -140,6 +140,8 @@ class NavigationEnv(EnvBase):
         self._button_task = cfg.task == "button"
         self._action_shape = (B, self.model.nu)
         self._bsize = batch_size  # (EnvBase.batch_size is a property)
+        self._has_goal = cfg.has_goal
+        self._move_out = torch.device("cpu") != self.device  # outputs are built on CPU
         self._needs_contacts = bool(
             (cfg.vases_num and cfg.constrain_vases) or cfg.buttons_num or cfg.gremlins_num
         )
@@ -221,6 +223,8 @@ class NavigationEnv(EnvBase):
             self._lidar_obj_slices[g] = slice(start, start + n)
             start += n
         self._lidar_num_objs = start
+        self._lidar_base = lidar_index_base(self.num_worlds, start, cfg.lidar_bins, self._lidar_group_ids,
+                                            len(self._lidar_groups)) if start else None
         # the hazards and the goal among the lidar objects (their distances serve cost and reward)
         self._hazards_objs = self._lidar_obj_slices.get("hazards")
         self._goal_obj = self._lidar_obj_slices["goal"].start if "goal" in self._lidar_obj_slices else None
@@ -329,9 +333,11 @@ class NavigationEnv(EnvBase):
                 if "gremlins" in self._lidar_obj_slices:
                     objs[:, self._lidar_obj_slices["gremlins"]] = qpos[:, self._gremlin_xy_idx]
                 rel = objs - xy[:, None, :]
+            G = len(self._lidar_groups)
+            base = self._lidar_base if n == self.num_worlds else None
             obs[:, self._lidar_start:] = lidar_from_offsets(
                 rel, yaw, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
-                groups=self._lidar_group_ids, num_groups=len(self._lidar_groups))
+                groups=self._lidar_group_ids, num_groups=G, base=base)
             if cfg.task == "button" and "buttons" in self._lidar_groups:
                 waiting = self._s.button_timer[rows] > 0
                 if waiting.any():
@@ -364,15 +370,10 @@ class NavigationEnv(EnvBase):
                 dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
                 batch_size=B, device=self._out_device, nested=False,
             )
-        # cost, cost_<source>..., agent_pos, goal_pos: one buffer, split into views
-        aux = np.empty((self.num_worlds, self._aux_width), dtype=np.float32)
-        ns = len(self._cost_sources)
-        cw = self._cost_width
-        aux[:, 0:cw] = st.cost
-        aux[:, cw:cw + ns] = st.cost_parts
-        aux[:, cw + ns:cw + 2 + ns] = st.agent_xy
-        if self.config.has_goal:
-            aux[:, cw + 2 + ns:cw + 4 + ns] = st.goal
+        # cost, cost_<source>..., agent_pos, goal_pos: one float32 buffer, split into views
+        parts = (st.cost, st.cost_parts, st.agent_xy, st.goal) if self._has_goal else \
+            (st.cost, st.cost_parts, st.agent_xy)
+        aux = np.concatenate(parts, axis=1, dtype=np.float32)
         src.update(zip(self._aux_keys, torch.from_numpy(aux).split_with_sizes(self._aux_sizes, -1)))
         if reward is not None:
             src["reward"] = torch.from_numpy(reward)
@@ -382,7 +383,7 @@ class NavigationEnv(EnvBase):
         src["terminated"] = torch.from_numpy(flags[1])
         src["truncated"] = torch.from_numpy(flags[2])
         td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
-        if self._out_device != self.device:
+        if self._move_out:
             td = td.to(self.device)
         return td
 
@@ -586,7 +587,7 @@ class NavigationEnv(EnvBase):
             qpos = np.array(self._qpos)
             sens = np.array(self._sens)
         xy, yaw = self.robot.planar_pose(qpos)
-        st.agent_xy = xy.copy()
+        st.agent_xy = xy.copy() if B == 1 else xy  # (for B > 1, qpos is a fresh gather)
         button_task = self._button_task
         if button_task:
             timer_running = st.button_timer > 0
@@ -643,7 +644,7 @@ class NavigationEnv(EnvBase):
         flags = np.zeros((3, B, 1), dtype=bool)
         terminated = flags[1, :, 0]
         may_end = False  # whether some world may have terminated
-        if cfg.has_goal:
+        if self._has_goal:
             if d2 is not None and self._goal_obj is not None:
                 dist = np.sqrt(d2[:, self._goal_obj])
             else:

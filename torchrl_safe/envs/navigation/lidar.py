@@ -55,9 +55,11 @@ def lidar_from_offsets(
     alias: bool = True,
     groups: np.ndarray | None = None,
     num_groups: int = 1,
+    base: np.ndarray | None = None,
 ) -> np.ndarray:
     """:func:`pseudo_lidar` from the world-frame offsets ``rel = objects_xy - agent_xy``
-    (``[B, N, 2]``, ``N >= 1``), for callers that need the offsets for something else too."""
+    (``[B, N, 2]``, ``N >= 1``), for callers that need the offsets for something else too.
+    ``base``: :func:`lidar_index_base` of the same sizes and groups (computed when not given)."""
     B, N = rel.shape[0], rel.shape[1]
     G = int(num_groups)
     if bins < 3:
@@ -73,12 +75,8 @@ def lidar_from_offsets(
     reading *= -1.0 / max_dist
     reading += 1.0
     np.maximum(reading, 0.0, out=reading)
-    key = (B, N, G, bins, None if groups is None else np.asarray(groups).tobytes())
-    base = _INDEX_CACHE.get(key)
-    if base is None:  # flat index of (world, group, bin 0) for every object
-        offset = 0 if groups is None else np.asarray(groups, dtype=np.int64) * bins
-        base = np.arange(B)[:, None] * (G * bins) + offset + np.zeros(N, dtype=np.int64)
-        base = _INDEX_CACHE[key] = base.reshape(1, -1)  # [1, B * N]
+    if base is None:
+        base = lidar_index_base(B, N, bins, groups, G)
     out = np.zeros(B * G * bins)
     if alias:  # one unbuffered maximum over the bin and both neighbours of every object
         # bins k, k + 1, k - 1 (cyclic) with weights 1, f, 1 - f: f * (0, 1, -1) + (1, 0, 1) is
@@ -94,3 +92,15 @@ def lidar_from_offsets(
     else:
         np.maximum.at(out, (base + k.reshape(1, -1)).ravel(), reading.ravel())
     return out.reshape(B, G * bins)
+
+
+def lidar_index_base(B: int, N: int, bins: int, groups: np.ndarray | None = None, num_groups: int = 1) -> np.ndarray:
+    """Flat output index of (world, group, bin 0) for every object, ``[1, B * N]`` (cached)."""
+    G = int(num_groups)
+    key = (B, N, G, bins, None if groups is None else np.asarray(groups).tobytes())
+    base = _INDEX_CACHE.get(key)
+    if base is None:
+        offset = 0 if groups is None else np.asarray(groups, dtype=np.int64) * bins
+        base = np.arange(B)[:, None] * (G * bins) + offset + np.zeros(N, dtype=np.int64)
+        base = _INDEX_CACHE[key] = base.reshape(1, -1)
+    return base
