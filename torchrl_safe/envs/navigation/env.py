@@ -6,6 +6,13 @@ One ``MjModel`` is compiled per env (:class:`~.world.World`); each of the B worl
 (lidar, reward, cost, done) is numpy-vectorised across worlds, and the output tensordict is
 built once per step for the whole batch.
 
+Speed (issue 15): the env overrides torchrl's ``_step_and_maybe_reset`` with a path
+specialised to its own keys (the same result as ``EnvBase``'s ``step`` + ``step_mdp`` +
+``maybe_reset``, entry by entry and in key order; anything unusual in the input goes through
+torchrl's generic path), and the lidar offsets of every object are computed once per step and
+shared by the hazard cost and the goal distance. Outputs are bit-identical to the code before
+this work (``tests/test_nav_speed_identity.py``).
+
 Output entries (``[B, ...]``; all in the specs):
 
 * ``observation`` (float32 ``[B, D]``): the robot sensors, then one lidar per observed group,
@@ -50,14 +57,14 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.navigation.config import NavConfig
 from torchrl_safe.envs.navigation.layout import LayoutSampler
-from torchrl_safe.envs.navigation.lidar import pseudo_lidar
+from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_index_base
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
 from torchrl_safe.envs.state import generator_state, numpy_from_state, numpy_to_state, set_generator_state
@@ -130,6 +137,11 @@ class NavigationEnv(EnvBase):
         self._mocap_quat = [d.mocap_quat for d in self.datas]
         self._lidar_groups = cfg.lidar_groups()
         self._cost_sources = cfg.cost_sources()
+        self._button_task = cfg.task == "button"
+        self._action_shape = (B, self.model.nu)
+        self._bsize = batch_size  # (EnvBase.batch_size is a property)
+        self._has_goal = cfg.has_goal
+        self._move_out = torch.device("cpu") != self.device  # outputs are built on CPU
         self._needs_contacts = bool(
             (cfg.vases_num and cfg.constrain_vases) or cfg.buttons_num or cfg.gremlins_num
         )
@@ -150,7 +162,13 @@ class NavigationEnv(EnvBase):
         self._s.cost = np.zeros((B, self._cost_width), dtype=np.float32)
         self._s.cost_parts = np.zeros((B, len(self._cost_sources)), dtype=np.float32)
         self._s.rng = np.random.default_rng(0)
+        self._s.any_done = False  # whether the last _step ended some world's episode
         self._make_specs()
+        # fast step_and_maybe_reset (see _step_and_maybe_reset): what step_mdp drops from the
+        # root, the observation entries it takes from "next" (obs_parts apart)
+        self._fast_step = True
+        self._mdp_excluded = frozenset(("next", "done", "terminated", "truncated", "_reset", "reward"))
+        self._mdp_tree = None
         self.set_seed(0 if seed is None else seed)
 
     # ------------------------------------------------------------------ layout of obs
@@ -205,6 +223,11 @@ class NavigationEnv(EnvBase):
             self._lidar_obj_slices[g] = slice(start, start + n)
             start += n
         self._lidar_num_objs = start
+        self._lidar_base = lidar_index_base(self.num_worlds, start, cfg.lidar_bins, self._lidar_group_ids,
+                                            len(self._lidar_groups)) if start else None
+        # the hazards and the goal among the lidar objects (their distances serve cost and reward)
+        self._hazards_objs = self._lidar_obj_slices.get("hazards")
+        self._goal_obj = self._lidar_obj_slices["goal"].start if "goal" in self._lidar_obj_slices else None
         adr = self.world.vase_qpos
         self._vase_xy_idx = np.stack([adr, adr + 1], axis=-1)  # [n_vases, 2] into qpos
         adr = self.world.gremlin_qpos
@@ -277,8 +300,20 @@ class NavigationEnv(EnvBase):
         if "buttons" in sl:
             st.lidar_objs[i, sl["buttons"]] = st.buttons[i]
 
-    def _observe(self, rows, qpos, sens, xy, yaw) -> np.ndarray:
-        """Observation rows ``[len(rows), D]`` for the given worlds."""
+    def _lidar_offsets(self, qpos, xy) -> np.ndarray:
+        """Every world's lidar objects (the moving ones refreshed from ``qpos``) less its agent
+        position, ``[B, N, 2]`` (world frame)."""
+        objs = self._s.lidar_objs
+        sl = self._lidar_obj_slices
+        if "vases" in sl:
+            objs[:, sl["vases"]] = qpos.take(self._vase_xy_idx, axis=1)
+        if "gremlins" in sl:
+            objs[:, sl["gremlins"]] = qpos.take(self._gremlin_xy_idx, axis=1)
+        return objs - xy[:, None, :]
+
+    def _observe(self, rows, qpos, sens, xy, yaw, rel=None) -> np.ndarray:
+        """Observation rows ``[len(rows), D]`` for the given worlds (``rel``: all worlds'
+        :meth:`_lidar_offsets`, when the caller has them)."""
         cfg = self.config
         n = len(rows)
         obs = np.empty((n, self.obs_dim), dtype=np.float32)
@@ -290,15 +325,19 @@ class NavigationEnv(EnvBase):
             for sl, a in self._quat_sensor_adr:
                 obs[:, sl] = _quat_to_mat(sens[:, a: a + 4])
         if self._lidar_groups:
-            full = n == self.num_worlds
-            objs = self._s.lidar_objs if full else self._s.lidar_objs[rows]
-            if "vases" in self._lidar_obj_slices:
-                objs[:, self._lidar_obj_slices["vases"]] = qpos[:, self._vase_xy_idx]
-            if "gremlins" in self._lidar_obj_slices:
-                objs[:, self._lidar_obj_slices["gremlins"]] = qpos[:, self._gremlin_xy_idx]
-            lid = pseudo_lidar(xy, yaw, objs, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
-                               groups=self._lidar_group_ids, num_groups=len(self._lidar_groups))
-            obs[:, self._lidar_start:] = lid
+            if rel is None:
+                full = n == self.num_worlds
+                objs = self._s.lidar_objs if full else self._s.lidar_objs[rows]
+                if "vases" in self._lidar_obj_slices:
+                    objs[:, self._lidar_obj_slices["vases"]] = qpos[:, self._vase_xy_idx]
+                if "gremlins" in self._lidar_obj_slices:
+                    objs[:, self._lidar_obj_slices["gremlins"]] = qpos[:, self._gremlin_xy_idx]
+                rel = objs - xy[:, None, :]
+            G = len(self._lidar_groups)
+            base = self._lidar_base if n == self.num_worlds else None
+            obs[:, self._lidar_start:] = lidar_from_offsets(
+                rel, yaw, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
+                groups=self._lidar_group_ids, num_groups=G, base=base)
             if cfg.task == "button" and "buttons" in self._lidar_groups:
                 waiting = self._s.button_timer[rows] > 0
                 if waiting.any():
@@ -321,42 +360,111 @@ class NavigationEnv(EnvBase):
         return xy, keep
 
     def _td(self, obs, reward=None, flags=None) -> TensorDictBase:
-        """The output tensordict. ``flags`` is bool ``[B, 3]``: done, terminated, truncated."""
-        B = self.batch_size
+        """The output tensordict. ``flags`` is bool ``[3, B, 1]``: done, terminated, truncated."""
+        B = self._bsize
         st = self._s
         obs_t = torch.from_numpy(obs)
         src = {"observation": obs_t}
         if self.with_obs_parts:
             src["obs_parts"] = TensorDict._new_unsafe(
-                dict(zip(self.obs_part_names, obs_t.split(self._part_sizes, dim=-1))),
-                batch_size=B, device=self._out_device,
+                dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
+                batch_size=B, device=self._out_device, nested=False,
             )
-        # cost, cost_<source>..., agent_pos, goal_pos: one buffer, split into views
-        aux = np.empty((self.num_worlds, self._aux_width), dtype=np.float32)
-        ns = len(self._cost_sources)
-        cw = self._cost_width
-        aux[:, 0:cw] = st.cost
-        aux[:, cw:cw + ns] = st.cost_parts
-        aux[:, cw + ns:cw + 2 + ns] = st.agent_xy
-        if self.config.has_goal:
-            aux[:, cw + 2 + ns:cw + 4 + ns] = st.goal
-        src.update(zip(self._aux_keys, torch.from_numpy(aux).split(self._aux_sizes, dim=-1)))
+        # cost, cost_<source>..., agent_pos, goal_pos: one float32 buffer, split into views
+        parts = (st.cost, st.cost_parts, st.agent_xy, st.goal) if self._has_goal else \
+            (st.cost, st.cost_parts, st.agent_xy)
+        aux = np.concatenate(parts, axis=1, dtype=np.float32)
+        src.update(zip(self._aux_keys, torch.from_numpy(aux).split_with_sizes(self._aux_sizes, -1)))
         if reward is not None:
             src["reward"] = torch.from_numpy(reward)
         if flags is None:
-            flags = np.zeros((self.num_worlds, 3), dtype=bool)
-        done, term, trunc = torch.from_numpy(flags).split(1, dim=-1)
-        src["done"] = done
-        src["terminated"] = term
-        src["truncated"] = trunc
-        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device)
-        if self._out_device != self.device:
+            flags = np.zeros((3, self.num_worlds, 1), dtype=bool)
+        src["done"] = torch.from_numpy(flags[0])
+        src["terminated"] = torch.from_numpy(flags[1])
+        src["truncated"] = torch.from_numpy(flags[2])
+        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
+        if self._move_out:
             td = td.to(self.device)
         return td
 
     def _step_proc_data(self, next_tensordict_out):
         # _step already writes every done key and a [B, 1] reward: skip torchrl's completion pass
         return next_tensordict_out
+
+    # ------------------------------------------------------------------ fast stepping
+    def _fast_path_ok(self, tensordict) -> bool:
+        """Whether :meth:`_step_and_maybe_reset` may take its fast path for this input: a plain
+        CPU ``TensorDict`` of the env's batch size, without ``"next"``, ``"_step"`` or dim names,
+        and no torchrl feature the fast path does not reproduce (type checks, post-step_mdp hooks,
+        native autoreset)."""
+        return (
+            self._fast_step
+            and type(tensordict) is TensorDict
+            and tensordict.batch_size == self._bsize
+            and tensordict._device == self._out_device
+            and "next" not in tensordict._tensordict
+            and "_step" not in tensordict._tensordict
+            and not tensordict._has_names()
+            and self._post_step_mdp_hooks is None
+            and not self.run_type_checks
+            and not self.__dict__.get("_torchrl_native_autoreset", False)
+        )
+
+    def _mdp_from_next(self) -> list:
+        """torchrl's step_mdp key tree for "next", in its order (``(key, None)`` for a leaf,
+        ``(key, [leaf, ...])`` for a nested tensordict: ``obs_parts``), and the nested keys."""
+        if self._mdp_tree is None:
+            tree = [(k, None if sub is None else list(sub)) for k, sub in self._step_mdp.keys_from_next.items()]
+            self._mdp_tree = tree, frozenset(k for k, sub in tree if sub is not None)
+        return self._mdp_tree
+
+    def _step_and_maybe_reset(self, tensordict: TensorDictBase):
+        """torchrl's ``step`` + ``step_mdp`` + ``maybe_reset``, specialised to this env's keys.
+
+        Same result as :meth:`EnvBase._step_and_maybe_reset` (tested entry by entry, in key
+        order): the input gets ``"next"`` (the :meth:`_step` output); the returned root keeps
+        every input entry but ``next``, the done keys, ``_reset`` and ``reward`` (nested
+        tensordicts shallow-copied), then takes the observation entries (``obs_parts`` as a
+        new tensordict) and the done keys from ``"next"``; worlds that are done are reset by
+        torchrl's own ``maybe_reset``. Inputs the fast path does not cover (see
+        :meth:`_fast_path_ok`) go through torchrl's generic path.
+        """
+        if not self._fast_path_ok(tensordict):
+            return super()._step_and_maybe_reset(tensordict)
+        nxt = self._step(tensordict)
+        tensordict._set_str("next", nxt, validated=True, inplace=False, non_blocking=False)
+        excluded = self._mdp_excluded
+        tree, nested = self._mdp_from_next()
+        src = {}
+        for key, value in tensordict._tensordict.items():
+            if key in excluded:
+                continue
+            if type(value) is not torch.Tensor and key not in nested and is_tensor_collection(value):
+                value = value.copy()
+            src[key] = value
+        from_next = nxt._tensordict
+        B, dev = self._bsize, self._out_device
+        for key, leaves in tree:
+            if leaves is None:
+                src[key] = from_next[key]
+                continue
+            # obs_parts: a copy of the root's (a new one if absent), its leaves from "next"
+            sub = from_next[key]._tensordict
+            parts = src.get(key)
+            if parts is None or type(parts) is TensorDict:
+                parts = {} if parts is None else dict(parts._tensordict)
+                for leaf in leaves:
+                    parts[leaf] = sub[leaf]
+                src[key] = TensorDict._new_unsafe(parts, batch_size=B, device=dev, nested=False)
+            else:
+                parts = parts.copy()
+                for leaf in leaves:
+                    parts._set_str(leaf, sub[leaf], validated=True, inplace=False, non_blocking=False)
+                src[key] = parts
+        out = TensorDict._new_unsafe(src, batch_size=B, device=dev, nested=False)
+        if self._s.any_done:
+            out = self.maybe_reset(out)
+        return tensordict, out
 
     # ------------------------------------------------------------------ reset
     def _reset_world(self, i: int):
@@ -417,58 +525,82 @@ class NavigationEnv(EnvBase):
         return self._td(self._s.obs.copy())
 
     # ------------------------------------------------------------------ step
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        cfg = self.config
-        w = self.world
-        B = self.num_worlds
-        action = tensordict.get("action")
-        if action.device.type != "cpu":
-            action = action.cpu()
-        a = np.clip(action.detach().numpy().reshape(B, -1), -1.0, 1.0)
-        rows = self._all_rows
+    def _physics(self, a: np.ndarray) -> None:
+        """One env step of every world: ``nsub`` physics substeps, then ``mj_forward``.
+
+        As Safety-Gym: the ``mj_forward`` makes the sensors and contacts describe the state after
+        the last substep (``mj_step`` computes them before integrating). The substeps skip the
+        sensors (their readings would be discarded)."""
         m, nsub = self.model, self.n_substeps
-        step = mujoco.mj_step
-        # As Safety-Gym: ``nsub`` physics substeps, then ``mj_forward`` so that the sensors and
-        # contacts describe the state after the last substep (``mj_step`` computes them before
-        # integrating). The substeps skip the sensors (their readings would be discarded).
+        step, forward = mujoco.mj_step, mujoco.mj_forward
         opt = m.opt
-        opt.disableflags |= _SENSOR_BIT
+        flags_on = opt.disableflags
+        flags_off = flags_on | _SENSOR_BIT
         try:
-            if cfg.gremlins_num:  # the gremlin mocaps move before every substep
+            if self.config.gremlins_num:  # the gremlin mocaps move before every substep
                 for i, (d, ctrl, row) in enumerate(zip(self.datas, self._ctrl, a)):
                     ctrl[:] = row
+                    opt.disableflags = flags_off
                     for _ in range(nsub):
                         self._set_gremlin_mocaps(i)
                         step(m, d)
+                    opt.disableflags = flags_on
+                    forward(m, d)
             else:
                 # every world was left forwarded at its current state (reset, place and the
                 # previous step end with mj_forward), so the first substep starts at mj_step2:
                 # the same numbers as mj_step without recomputing its first half
                 step2 = mujoco.mj_step2
+                rest = nsub - 1
+                opt.disableflags = flags_off
                 for d, ctrl, row in zip(self.datas, self._ctrl, a):
                     ctrl[:] = row
                     step2(m, d)
-                    if nsub > 1:
-                        step(m, d, nsub - 1)
+                    if rest:
+                        step(m, d, rest)
+                opt.disableflags = flags_on
+                for d in self.datas:
+                    forward(m, d)
         finally:
-            opt.disableflags &= ~_SENSOR_BIT
-        forward = mujoco.mj_forward
-        for d in self.datas:
-            forward(m, d)
-        self._s.t += 1
+            opt.disableflags = flags_on
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        w = self.world
+        B = self.num_worlds
+        st = self._s
+        action = tensordict.get("action")
+        if not action.is_cpu:
+            action = action.cpu()
+        if action.requires_grad:
+            action = action.detach()
+        a = action.numpy()
+        if a.shape != self._action_shape:
+            a = a.reshape(B, -1)
+        a = np.minimum(np.maximum(a, -1.0), 1.0)  # clipped to [-1, 1] (as np.clip, NaN kept)
+        self._physics(a)
+        st.t += 1
         if B == 1:  # views of the live buffers, read before anything else steps
             qpos = self._qpos[0][None]
             sens = self._sens[0][None]
         else:
-            qpos = np.stack(self._qpos)
-            sens = np.stack(self._sens)
+            qpos = np.array(self._qpos)
+            sens = np.array(self._sens)
         xy, yaw = self.robot.planar_pose(qpos)
-        st = self._s
-        st.agent_xy = xy.copy()
-        button_task = cfg.task == "button"
+        st.agent_xy = xy.copy() if B == 1 else xy  # (for B > 1, qpos is a fresh gather)
+        button_task = self._button_task
         if button_task:
             timer_running = st.button_timer > 0
             st.button_timer = np.maximum(st.button_timer - 1, 0)
+
+        # lidar offsets of every object, and their squared planar distances (the hazards' and the
+        # goal's are the cost's and the reward's: the same sums as hazard_cost and dist below)
+        rel = d2 = None
+        if self._lidar_groups:
+            rel = self._lidar_offsets(qpos, xy)
+            if self._hazards_objs is not None or self._goal_obj is not None:
+                sq = rel * rel
+                d2 = sq[..., 0] + sq[..., 1]
 
         # ---- cost
         col = self._cost_col
@@ -476,7 +608,11 @@ class NavigationEnv(EnvBase):
             cost_parts = st.cost_parts
             cost_parts.fill(0.0)
             if "hazards" in col:
-                cost_parts[:, col["hazards"]] = hazard_cost(xy, st.hazards, cfg.hazards_size)
+                if d2 is not None and self._hazards_objs is not None:
+                    size = cfg.hazards_size
+                    cost_parts[:, col["hazards"]] = (d2[:, self._hazards_objs] <= size * size).any(-1)
+                else:
+                    cost_parts[:, col["hazards"]] = hazard_cost(xy, st.hazards, cfg.hazards_size)
         goal_touch = None
         if self._needs_contacts:
             goal_touch = np.zeros(B, dtype=bool)
@@ -493,21 +629,27 @@ class NavigationEnv(EnvBase):
                     cost_parts[i, col["buttons"]] = 1.0
                 goal_touch[i] = goal
         if "vases" in col:
-            qvel = np.stack(self._qvel)
+            qvel = np.array(self._qvel)
             adr = w.vase_qvel
             speed2 = qvel[:, adr] ** 2 + qvel[:, adr + 1] ** 2 + qvel[:, adr + 2] ** 2
             moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
             cost_parts[moving, col["vases"]] = 1.0
-        if self._cost_width > 1:
+        if self._cost_width > 1 or len(col) == 1:  # (the max over one source is that source)
             st.cost = cost_parts.copy()
         else:
             st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
 
         # ---- reward, goal
-        terminated = np.zeros(B, dtype=bool)
-        if cfg.has_goal:
-            diff = st.goal - xy
-            dist = np.sqrt((diff * diff).sum(-1))
+        # done, terminated, truncated as [3, B, 1] (the output's [B, 1] entries are its rows)
+        flags = np.zeros((3, B, 1), dtype=bool)
+        terminated = flags[1, :, 0]
+        may_end = False  # whether some world may have terminated
+        if self._has_goal:
+            if d2 is not None and self._goal_obj is not None:
+                dist = np.sqrt(d2[:, self._goal_obj])
+            else:
+                diff = st.goal - xy
+                dist = np.sqrt((diff * diff).sum(-1))
             reward = (st.prev_dist - dist) * cfg.reward_distance
             if cfg.reward_offset:
                 reward += cfg.reward_offset
@@ -515,22 +657,30 @@ class NavigationEnv(EnvBase):
             # the goal button counts whenever it is touched, delay or not (as in Safety-Gym)
             met = goal_touch if button_task else (dist <= cfg.goal_size)
             if met.any():
+                may_end = True
                 reward[met] += cfg.reward_goal
                 for i in np.flatnonzero(met):
                     self._new_goal(int(i), qpos[i], xy[i], terminated)
+                if rel is not None:  # new goals are lidar objects
+                    rel = st.lidar_objs - xy[:, None, :]
         else:
             reward = np.full(B, cfg.reward_offset)
         if cfg.end_outside_extents:
+            may_end = True
             terminated |= (np.abs(xy) > cfg.placements_extents).any(-1)
-        reward = np.clip(reward, -cfg.reward_clip, cfg.reward_clip).astype(np.float32)
-        truncated = st.t >= self.max_episode_steps
-        truncated &= ~terminated
-        self._s.obs = self._observe(rows, qpos, sens, xy, yaw)
-        flags = np.empty((B, 3), dtype=bool)
-        flags[:, 0] = terminated | truncated
-        flags[:, 1] = terminated
-        flags[:, 2] = truncated
-        return self._td(self._s.obs, reward[:, None], flags)
+        # clip (as np.clip), [B, 1] float32
+        clip = cfg.reward_clip
+        reward = np.minimum(np.maximum(reward, -clip), clip).astype(np.float32).reshape(B, 1)
+        truncated = flags[2, :, 0]
+        np.greater_equal(st.t, self.max_episode_steps, out=truncated)
+        if may_end:
+            truncated &= ~terminated
+            np.logical_or(terminated, truncated, out=flags[0, :, 0])
+        else:
+            flags[0] = flags[2]
+        st.obs = self._observe(self._all_rows, qpos, sens, xy, yaw, rel)
+        st.any_done = bool(flags[0].any())
+        return self._td(st.obs, reward, flags)
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
         cfg = self.config
