@@ -17,6 +17,7 @@ from torchrl_safe.objectives.ppo_lag import PPOLagLoss
 from torchrl_safe.objectives.soft_update import FusedSoftUpdate
 from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss, huber_quantile_loss
 from torchrl_safe.objectives.wcsac import SACLagLoss, WCSACLoss
+from torchrl_safe.objectives.vectorized import VectorizedWCSAC  # noqa: E402  (imports wcsac)
 
 __all__ = [
     "CHAPTER_6_COMMON",
@@ -35,6 +36,7 @@ __all__ = [
     "PPOLagLoss",
     "QuantileCostLoss",
     "SACLagLoss",
+    "VectorizedWCSAC",
     "WCSACLoss",
     "conjugate_gradient",
     "cpo_step",
