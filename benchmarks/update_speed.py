@@ -14,6 +14,15 @@ draws fresh fractions for every batch row, as the published code does.
 
     PYTHONPATH=. python benchmarks/update_speed.py [--repeats 7] [--updates 40]
 
+``--runs S`` (issue 16) measures something else: updates per second *per run* of ``S`` runs trained as
+one :class:`~torchrl_safe.objectives.VectorizedWCSAC` group (stacked parameters, one batched update,
+including the ``torch.stack`` of the S sampled batches) against ``S`` sequential single runs (``OursWCSAC``,
+the recipes' loss + fused Adam + target updater), interleaved, at the Spy (1-d obs/action, 2x16, batch
+256, IQN), SaGui-Static (44-d obs, 2 actions, 2x32, batch 32, SAC-Lag) and 2x256 (60-d obs, batch 256,
+SAC-Lag and IQN) settings; targets (S = 5, one thread): >= 2x, >= 3x, >= 0.95x::
+
+    PYTHONPATH=. python benchmarks/update_speed.py --runs 5 --threads 1 [--repeats 7] [--updates 40]
+
 Measured with torch's default thread count unless ``--threads`` is given; the machine may be
 shared, so read the ratios (measured side by side) rather than the absolute rates. On a
 loaded 2-core machine two intra-op threads make every timing erratic (one-off stalls of 10x);
@@ -286,6 +295,70 @@ def _rate(impl, batches, n):
     return n / (time.perf_counter() - start)
 
 
+RUN_SETTINGS = {
+    # name: (obs, act, hidden, batch, critic config, target speed-up)
+    "Spy (IQN)": (1, 1, 16, 256, dict(critic="iqn", alpha=0.1, safety_lr_multiplier=20.0, share_fractions=True), 2.0),
+    "SaGui-Static (SAC-Lag)": (44, 2, 32, 32, dict(critic="expected", alpha=1.0), 3.0),
+    "2x256 (SAC-Lag)": (60, 2, 256, 256, dict(critic="expected", alpha=1.0), 0.95),
+    "2x256 (IQN)": (60, 2, 256, 256, dict(critic="iqn", alpha=0.5, safety_lr_multiplier=20.0, share_fractions=True),
+                    0.95),
+}
+
+
+class SequentialRuns:
+    """``S`` single runs, one update each per :meth:`update` (what S processes would do, one after the other)."""
+
+    def __init__(self, runs):
+        self.runs = runs
+
+    def update(self, batches):
+        for run, td in zip(self.runs, batches):
+            run.update(td)
+
+
+class VectorizedRuns:
+    """The same ``S`` runs as one :class:`VectorizedWCSAC` group; the stack of the S batches is timed too."""
+
+    def __init__(self, runs, lr=1e-3, tau=0.005):
+        from torchrl_safe.objectives import VectorizedWCSAC
+
+        self.group = VectorizedWCSAC([r.loss for r in runs], lr=lr, tau=tau)
+
+    def update(self, batches):
+        self.group.update(torch.stack(batches))
+
+
+def runs_main(args):
+    S = args.runs
+    impls = {}
+    for name, (obs, act, hidden, batch, cfg, _) in RUN_SETTINGS.items():
+        cfg = dict(cfg)
+        critic = cfg.pop("critic")
+        seq = [OursWCSAC(critic, obs, act, (hidden, hidden), **cfg) for _ in range(S)]
+        vec = [OursWCSAC(critic, obs, act, (hidden, hidden), **cfg) for _ in range(S)]
+        data = [[make_batch(batch, obs, act, seed=10 * k + s) for s in range(S)] for k in range(4)]
+        impls[(name, "sequential")] = (SequentialRuns(seq), data)
+        impls[(name, "vectorized")] = (VectorizedRuns(vec), data)
+    rates = {k: [] for k in impls}
+    for rep in range(args.repeats):
+        order = list(impls) if rep % 2 == 0 else list(reversed(list(impls)))
+        for key in order:
+            impl, data = impls[key]
+            rates[key].append(_rate(impl, data, args.updates))  # group updates/s = per-run updates/s
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, S = {S} runs, {args.repeats} repeats x "
+          f"{args.updates} updates per run, interleaved; per-run updates/s: median [min, max] over repeats")
+    print(f"| setting | sequential upd/s per run | vectorized upd/s per run | speed-up (median) | speed-up range | "
+          f"target | |")
+    print("|---|---|---|---|---|---|---|")
+    for name, (*_, target) in RUN_SETTINGS.items():
+        seq, vec = rates[(name, "sequential")], rates[(name, "vectorized")]
+        ratio = statistics.median(vec) / statistics.median(seq)
+        ratios = sorted(v / s for v, s in zip(vec, seq))
+        print(f"| {name} | {statistics.median(seq):.1f} [{min(seq):.1f}, {max(seq):.1f}] | "
+              f"{statistics.median(vec):.1f} [{min(vec):.1f}, {max(vec):.1f}] | {ratio:.2f}x | "
+              f"{ratios[0]:.2f}-{ratios[-1]:.2f}x | >= {target:g}x | {'ok' if ratio >= target else 'MISS'} |")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=7)
@@ -295,11 +368,17 @@ def main():
     parser.add_argument("--act", type=int, default=2)
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
+    parser.add_argument("--runs", type=int, default=0,
+                        help="S > 0: per-run update rate of S vectorized runs vs S sequential single runs")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     keep_freed_memory()  # as the recipes do; process-wide, so both implementations get it
     torch.manual_seed(0)
+    if args.runs:
+        if args.runs < 1:
+            raise SystemExit(f"--runs={args.runs} is not allowed: it must be a positive number of runs.")
+        return runs_main(args)
     hidden = (args.hidden, args.hidden)
     batches = [make_batch(args.batch, args.obs, args.act, seed=s) for s in range(4)]
     impls = {}

@@ -219,14 +219,34 @@ class OffPolicyTrainer:
         return {k: (v / n).item() for k, v in totals.items()}
 
     def train(self, resume: bool = False) -> "OffPolicyTrainer":
-        s = self.schedule
+        collector = self.open(resume)
+        if collector is None:
+            return self
+        try:
+            for batch in collector:
+                self.collect(batch)
+                window = self._update() if self.update_due() else None
+                self.after_update(window)
+            self.save_checkpoint()  # while the collector is alive: its state is part of the checkpoint
+        finally:
+            self.close()
+        return self
+
+    # -- the loop's steps (also driven by a VectorizedOffPolicyTrainer for S runs at once) --------
+    def open(self, resume: bool = False):
+        """Load the checkpoint (``resume``), build the env and the collector; ``None`` if nothing is left to do."""
         if resume:
             self.load_checkpoint()
             self.good_checkpoint = self.checkpointer.path
+        return self.start_collector()
+
+    def start_collector(self):
+        """Build the env and the collector for the frames still missing (``None`` if none are)."""
+        s = self.schedule
         remaining = s.total_frames - self.frames
         if remaining <= 0:
-            return self
-        saved = self._resume_state if resume else None
+            return None
+        saved = self._resume_state
         exact = saved is not None and saved.get("env") is not None and saved.get("collector") is not None
         if saved is not None and not exact:
             warnings.warn(
@@ -259,39 +279,55 @@ class OffPolicyTrainer:
             )
         self._env, self._collector = env, collector
         self._resume_state = None
-        bar = tqdm(total=s.total_frames, initial=self.frames, disable=not self.progress, dynamic_ncols=True,
-                   desc="train")
-        last_log = self.frames // s.log_every
-        last_eval = self.frames // s.eval_every if s.eval_every else 0
-        last_ckpt = self.frames // s.checkpoint_every if s.checkpoint_every else 0
-        window: dict[str, float] = {}
-        try:
-            for batch in collector:
-                n = batch.numel()
-                self.frames += n
-                bar.update(n)
-                self.replay.extend(batch.reshape(-1))
-                self._record_episodes(batch)
-                if self.frames >= s.update_after and self._ready():
-                    window = self._update()
-                if self.frames // s.log_every > last_log or self.frames >= s.total_frames:
-                    last_log = self.frames // s.log_every
-                    self._log(window)
-                    bar.set_postfix(self._postfix(window), refresh=False)
-                if s.eval_every and self.evaluate is not None and self.frames // s.eval_every > last_eval:
-                    last_eval = self.frames // s.eval_every
-                    metrics = self.evaluate(self.eval_episodes)
-                    self.logger.log(self.frames, {f"eval/{k}": v for k, v in metrics.items()})
-                if s.checkpoint_every and self.frames // s.checkpoint_every > last_ckpt:
-                    last_ckpt = self.frames // s.checkpoint_every
-                    self.save_checkpoint()
-                maybe_kill_for_test(self.frames)
-            self.save_checkpoint()  # while the collector is alive: its state is part of the checkpoint
-        finally:
-            collector.shutdown()
+        self._bar = tqdm(total=s.total_frames, initial=self.frames, disable=not self.progress, dynamic_ncols=True,
+                         desc="train")
+        self._last_log = self.frames // s.log_every
+        self._last_eval = self.frames // s.eval_every if s.eval_every else 0
+        self._last_ckpt = self.frames // s.checkpoint_every if s.checkpoint_every else 0
+        self._window: dict[str, float] = {}
+        return collector
+
+    def collect(self, batch: TensorDictBase) -> None:
+        """Count, store and record one collected batch."""
+        n = batch.numel()
+        self.frames += n
+        self._bar.update(n)
+        self.replay.extend(batch.reshape(-1))
+        self._record_episodes(batch)
+
+    def update_due(self) -> bool:
+        return self.frames >= self.schedule.update_after and self._ready()
+
+    def checkpoint_due(self) -> bool:
+        """Whether :meth:`after_update` will write a checkpoint at the current frame count."""
+        s = self.schedule
+        return bool(s.checkpoint_every) and self.frames // s.checkpoint_every > self._last_ckpt
+
+    def after_update(self, window: dict | None) -> None:
+        """Log, evaluate and checkpoint when due (``window``: the update phase's mean losses, or None)."""
+        s = self.schedule
+        if window is not None:
+            self._window = window
+        if self.frames // s.log_every > self._last_log or self.frames >= s.total_frames:
+            self._last_log = self.frames // s.log_every
+            self._log(self._window)
+            self._bar.set_postfix(self._postfix(self._window), refresh=False)
+        if s.eval_every and self.evaluate is not None and self.frames // s.eval_every > self._last_eval:
+            self._last_eval = self.frames // s.eval_every
+            metrics = self.evaluate(self.eval_episodes)
+            self.logger.log(self.frames, {f"eval/{k}": v for k, v in metrics.items()})
+        if self.checkpoint_due():
+            self._last_ckpt = self.frames // s.checkpoint_every
+            self.save_checkpoint()
+        maybe_kill_for_test(self.frames)
+
+    def close(self) -> None:
+        if self._collector is not None:
+            self._collector.shutdown()
+        bar = getattr(self, "_bar", None)
+        if bar is not None:
             bar.close()
         self._env = self._collector = None
-        return self
 
     def _episode_stats(self) -> dict:
         mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
