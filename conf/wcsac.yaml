@@ -12,6 +12,8 @@ defaults:
 alpha: 1.0            # risk level of the CVaR constraint, in (0, 1]; 1 = risk-neutral
 cost_limit: null      # episode cost limit d; null = the env's default
 seed: 0
+seeds: null          # a list, e.g. [0,1,2,3,4]: train these runs in one process with one batched update,
+                     # each in <run dir>/<overrides>-seed-<s>/ (as a multirun); alpha / cost_limit may then be lists
 total_frames: 30000   # environment steps of training
 eval_episodes: 1000   # episodes of the final risk-aware evaluation
 resume: false         # continue from the last checkpoint in the run directory

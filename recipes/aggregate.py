@@ -77,11 +77,13 @@ def summarise(sweep_dir: Path, group_out=("seed",)) -> dict:
 def format_summary(summary: dict) -> str:
     if not summary:
         return "no finished runs (no eval.json) found"
-    metrics = list(next(iter(summary.values()))["metrics"])
+    # groups may have different metrics (a sweep over alpha adds each run's own cvar_<alpha>): a column each, "-" where absent
+    metrics = list(dict.fromkeys(m for entry in summary.values() for m in entry["metrics"]))
     head = "| setting | runs | " + " | ".join(metrics) + " |"
     lines = [head, "|" + "---|" * (len(metrics) + 2)]
     for key, entry in summary.items():
-        cells = [f"{entry['metrics'][m]['mean']:.3f} ± {entry['metrics'][m]['std']:.3f}" for m in metrics]
+        cells = [f"{entry['metrics'][m]['mean']:.3f} ± {entry['metrics'][m]['std']:.3f}" if m in entry["metrics"]
+                 else "-" for m in metrics]
         lines.append(f"| {key} | {entry['runs']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -5,9 +5,15 @@
     python recipes/wcsac.py algo=sac                                        # unconstrained SAC
     python recipes/wcsac.py -m alpha=0.1,0.5,0.9 seed=0,1,2                 # a sweep
     python recipes/wcsac.py ... resume=true                                 # continue a killed run
+    python recipes/wcsac.py env=spy_bimodal critic=iqn alpha=0.1 seeds=[0,1,2,3,4]   # 5 runs, one process
+    python recipes/wcsac.py seeds=[0,1,2] alpha=[0.1,0.5,0.9]               # per-run risk levels
 
 Outputs go to the Hydra run directory: ``progress.csv`` and logger files, ``checkpoint.pt``,
-``policy.pt``, ``eval.json``, ``episodes.pt`` and ``cost_distribution.png``.
+``policy.pt``, ``eval.json``, ``episodes.pt`` and ``cost_distribution.png``. With ``seeds=[...]``
+(issue 16) the runs train in one process with one batched update
+(:class:`~torchrl_safe.objectives.VectorizedWCSAC`), each in its own subdirectory of the run
+directory named and laid out as a Hydra multirun's (``recipes/aggregate.py sweep_dir=<run dir>``
+summarises them); ``alpha`` and ``cost_limit`` may then be lists with one value per seed.
 """
 
 from __future__ import annotations
@@ -29,6 +35,13 @@ from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers $
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
+from torchrl_safe.training.vectorized import (  # noqa: E402
+    VectorizedOffPolicyTrainer,
+    common_resume_frames,
+    run_configs,
+    validate_seeds,
+    write_run_files,
+)
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,
@@ -51,23 +64,10 @@ from torchrl_safe.training import (  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table  # noqa: E402
 
 
-@hydra.main(config_path="../conf", config_name="wcsac", version_base="1.3")
-@exits_on_nonfinite
-def main(cfg: DictConfig) -> dict:
-    # 1. Check every setting before any work starts.
-    try:
-        validate_known_keys(cfg, "wcsac")
-        validate_wcsac_config(cfg)
-        check_run_settings(cfg, "wcsac", checkpoints=[Path(HydraConfig.get().runtime.output_dir) / "checkpoint.pt"])
-    except ConfigError as err:
-        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
-        raise SystemExit(f"Invalid configuration: {err}") from None
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+def build_run(cfg, run_dir: Path, progress: bool = True) -> dict:
+    """Seed, env, actor, loss, optimizer, targets, replay, eval env and trainer of one run."""
     torch.manual_seed(cfg.seed)
-    configure_cpu(cfg.threads)
     d = episode_cost_limit(cfg)
-
-    # 2. Env, actor, loss (reward critics + cost critic + weights), optimizer, targets, replay.
     env = build_env(cfg.env, seed=cfg.seed)
     actor, actor_net = build_actor(env, cfg.network)
     loss, d_bar = build_loss(cfg, env, actor)
@@ -77,8 +77,6 @@ def main(cfg: DictConfig) -> dict:
     eval_env = build_eval_env(cfg.env, seed=cfg.seed)
     print(f"{cfg.algo.name} critic={cfg.critic.name} alpha={cfg.alpha} on {cfg.env.name}: "
           f"d={d:g}, per-step discounted limit d̄={d_bar:.4f}; run dir {run_dir}")
-
-    # 3. Train: collect, store, update, log, evaluate and checkpoint (resumable).
     trainer = OffPolicyTrainer(
         make_env=lambda seed: build_env(cfg.env, seed=seed),
         policy=collection_policy(actor),  # samples like the actor, without its distribution bookkeeping
@@ -94,19 +92,68 @@ def main(cfg: DictConfig) -> dict:
         evaluate=lambda n: summary_scalars(evaluate_policy(eval_env, actor, n, d, alpha=cfg.alpha)),
         eval_episodes=cfg.schedule.eval_episodes_during_training,
         extra_state={"eval_env": EnvCheckpoint(eval_env)},  # periodic evaluations advance it
+        progress=progress,
     )
-    try:
-        trainer.train(resume=cfg.resume)
-    except FileFormatError as err:
-        raise SystemExit(f"Refused: {err}") from None
-    save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=["observation"],
-                env=cfg.env.name, frames=trainer.frames)
+    return {"cfg": cfg, "run_dir": run_dir, "actor": actor, "actor_net": actor_net, "loss": loss,
+            "trainer": trainer, "eval_env": eval_env, "d": d}
 
-    # 4. Risk-aware evaluation of the final policy.
-    metrics = evaluate_policy(eval_env, actor, cfg.eval_episodes, d, run_dir=run_dir, alpha=cfg.alpha,
-                              label=f"{cfg.critic.name} α={cfg.alpha:g}")
+
+def finish_run(run: dict) -> dict:
+    """``policy.pt`` and the risk-aware evaluation of the final policy (``eval.json``)."""
+    cfg, run_dir = run["cfg"], run["run_dir"]
+    save_policy(run_dir / "policy.pt", run["actor"], "tanh_normal", run["actor_net"], observation_keys=["observation"],
+                env=cfg.env.name, frames=run["trainer"].frames)
+    metrics = evaluate_policy(run["eval_env"], run["actor"], cfg.eval_episodes, run["d"], run_dir=run_dir,
+                              alpha=cfg.alpha, label=f"{cfg.critic.name} α={cfg.alpha:g}")
     print(format_metrics_table(metrics))
     return metrics
+
+
+@hydra.main(config_path="../conf", config_name="wcsac", version_base="1.3")
+@exits_on_nonfinite
+def main(cfg: DictConfig) -> dict | list:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    # 1. Check every setting before any work starts (each run's, with seeds=[...]).
+    try:
+        validate_known_keys(cfg, "wcsac")
+        seeds = validate_seeds(cfg)
+        runs = None if seeds is None else run_configs(cfg, HydraConfig.get().overrides.task, run_dir)
+        for run_cfg in [cfg] if runs is None else [r[0] for r in runs]:
+            validate_wcsac_config(run_cfg)
+        checkpoints = [run_dir / "checkpoint.pt"] if runs is None else [d / "checkpoint.pt" for _, d, _ in runs]
+        check_run_settings(cfg, "wcsac", checkpoints=checkpoints)
+    except ConfigError as err:
+        restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
+        raise SystemExit(f"Invalid configuration: {err}") from None
+    configure_cpu(cfg.threads)
+
+    if runs is not None:  # S runs in one process: per-run trainers, one batched update
+        from torchrl_safe.objectives import VectorizedWCSAC
+
+        for run_cfg, d, overrides in runs:
+            write_run_files(run_cfg, d, overrides)
+        if cfg.resume:  # before the loggers read each run's checkpoint frames
+            try:
+                common_resume_frames([d for _, d, _ in runs])
+            except FileFormatError as err:
+                raise SystemExit(f"Refused: {err}") from None
+        built = [build_run(run_cfg, d, progress=False) for run_cfg, d, _ in runs]
+        group = VectorizedWCSAC([r["loss"] for r in built], lr=cfg.algo.lr, tau=cfg.algo.tau)
+        try:
+            VectorizedOffPolicyTrainer([r["trainer"] for r in built], group).train(resume=cfg.resume)
+        except FileFormatError as err:
+            raise SystemExit(f"Refused: {err}") from None
+        return [finish_run(r) for r in built]
+
+    # 2. Env, actor, loss (reward critics + cost critic + weights), optimizer, targets, replay.
+    run = build_run(cfg, run_dir)
+    # 3. Train: collect, store, update, log, evaluate and checkpoint (resumable).
+    try:
+        run["trainer"].train(resume=cfg.resume)
+    except FileFormatError as err:
+        raise SystemExit(f"Refused: {err}") from None
+    # 4. Risk-aware evaluation of the final policy.
+    return finish_run(run)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,139 @@
+"""``recipes/wcsac.py seeds=[...]``: S runs in one process, per-run directories, resume, validation (issue 16)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from tests.conftest import TINY
+from torchrl_safe.training.config import ConfigError
+from torchrl_safe.training.vectorized import validate_seeds
+
+REPO = Path(__file__).resolve().parents[1]
+RECIPE = [sys.executable, str(REPO / "recipes" / "wcsac.py"), "critic=iqn", *TINY]
+
+
+def _run(args, env=None, expect=0):
+    out = subprocess.run(RECIPE + args, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, **(env or {})})
+    assert out.returncode == expect, out.stderr[-3000:]
+    return out
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _run_dirs(root: Path) -> dict[int, Path]:
+    """``{seed: directory}`` of a seeds=[...] launch, read from each run's .hydra/config.yaml."""
+    out = {}
+    for cfg in root.glob("*/.hydra/config.yaml"):
+        out[int(OmegaConf.load(cfg).seed)] = cfg.parent.parent
+    return out
+
+
+def test_one_run_group_is_the_single_run(tmp_path):
+    """seeds=[3] draws the same random numbers in the same order as seed=3: the same run to float rounding."""
+    _run(["alpha=0.5", "seed=3", f"hydra.run.dir={tmp_path / 'single'}"])
+    _run(["alpha=0.5", "seeds=[3]", f"hydra.run.dir={tmp_path / 'group'}"])
+    (run,) = _run_dirs(tmp_path / "group").values()
+    single, grouped = _rows(tmp_path / "single" / "progress.csv"), _rows(run / "progress.csv")
+    assert len(single) == len(grouped) == 6
+    for a, b in zip(single, grouped):
+        assert a.keys() == b.keys()
+        for key in a:
+            if a[key] not in ("", "nan"):
+                assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-4, abs=1e-6), key
+    ea = json.loads((tmp_path / "single" / "eval.json").read_text())
+    eb = json.loads((run / "eval.json").read_text())
+    assert eb["expected_cost"] == pytest.approx(ea["expected_cost"], rel=1e-4)
+    assert eb["cvar"] == pytest.approx(ea["cvar"], rel=1e-4)
+
+
+def test_two_runs_killed_resumed_and_aggregated(tmp_path):
+    args = ["seeds=[0,1]", "alpha=[0.25,0.5]", "schedule.checkpoint_every=100"]
+    whole = tmp_path / "whole"
+    _run(args + [f"hydra.run.dir={whole}"])
+    runs = _run_dirs(whole)
+    assert sorted(runs) == [0, 1]
+    for seed, alpha in ((0, 0.25), (1, 0.5)):
+        d = runs[seed]
+        assert {"policy.pt", "eval.json", "checkpoint.pt", "progress.csv", "episodes.pt"} <= {p.name for p in d.iterdir()}
+        assert OmegaConf.load(d / ".hydra" / "config.yaml").alpha == alpha
+        assert f"seed={seed}" in OmegaConf.load(d / ".hydra" / "overrides.yaml")
+        metrics = json.loads((d / "eval.json").read_text())
+        assert ("0.25" in metrics["cvar"]) == (alpha == 0.25)  # the risk-aware evaluation at the run's own alpha
+        state = torch.load(d / "checkpoint.pt", weights_only=True)
+        assert state["frames"] == 300 and state["updates"] == 24
+        assert state["optimizer"]["state"]  # each run's own Adam moments, written back from the group
+    first = [json.loads((runs[s] / "eval.json").read_text()) for s in (0, 1)]
+    assert first[0]["expected_cost"] != first[1]["expected_cost"]
+
+    # Killed right after run 0 wrote its 200-frame checkpoint and before run 1 did: the resume continues
+    # both from 100 frames (run 0's previous checkpoint) and finishes as the uninterrupted runs did.
+    cut = tmp_path / "cut"
+    _run(args + [f"hydra.run.dir={cut}"], env={"TORCHRL_SAFE_TEST_SIGKILL_AT_FRAMES": "200"}, expect=-9)
+    cut_runs = _run_dirs(cut)
+    assert torch.load(cut_runs[0] / "checkpoint.pt", weights_only=True)["frames"] == 200
+    assert torch.load(cut_runs[1] / "checkpoint.pt", weights_only=True)["frames"] == 100
+    assert not (cut_runs[0] / "eval.json").exists()
+    _run(args + [f"hydra.run.dir={cut}", "resume=true"])
+    for seed in (0, 1):
+        state = torch.load(cut_runs[seed] / "checkpoint.pt", weights_only=True)
+        assert state["frames"] == 300 and state["resumes"] == 1
+        assert [int(r["frames"]) for r in _rows(cut_runs[seed] / "progress.csv")] == list(range(50, 301, 50))
+        resumed = json.loads((cut_runs[seed] / "eval.json").read_text())
+        assert resumed["expected_cost"] == pytest.approx(first[seed]["expected_cost"], rel=1e-5)
+
+    # the per-run directories are a multirun's: aggregate groups them by alpha, without the seed
+    agg = subprocess.run([sys.executable, str(REPO / "recipes" / "aggregate.py"), f"sweep_dir={whole}"],
+                         capture_output=True, text=True, timeout=120)
+    assert agg.returncode == 0, agg.stderr[-3000:]
+    summary = json.loads((whole / "summary.json").read_text())
+    assert len(summary) == 2 and all(entry["runs"] == 1 for entry in summary.values())
+    assert all("seed" not in key for key in summary) and any("alpha=0.25" in key for key in summary)
+    assert "cvar_0.25" in agg.stdout  # a column for the metric only one group has
+
+    # a resume with other seeds is refused before any work
+    refused = _run(["seeds=[0,2]", "alpha=[0.25,0.5]", "schedule.checkpoint_every=100", f"hydra.run.dir={whole}",
+                    "resume=true"], expect=1)
+    assert "seeds" in refused.stderr
+
+
+def _cfg(**kw):
+    base = {"seeds": None, "alpha": 1.0, "cost_limit": None, "algo": {"name": "sac_lag"},
+            "critic": {"name": "iqn", "head_hidden_sizes": []}}
+    base.update(kw)
+    return OmegaConf.create(base)
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"seeds": [0, 0]}, "the seeds must differ"),
+    ({"seeds": []}, "non-empty list"),
+    ({"seeds": [0, -1]}, "non-negative integers"),
+    ({"seeds": 3}, "non-empty list"),
+    ({"alpha": [0.1, 0.5]}, "needs seeds"),
+    ({"seeds": [0, 1, 2], "alpha": [0.1, 0.5]}, "2 entries for 3 seeds"),
+    ({"seeds": [0, 1], "cost_limit": [1.0]}, "1 entries for 2 seeds"),
+    ({"seeds": [0, 1], "algo": {"name": "sac"}}, "algo=sac"),
+    ({"seeds": [0, 1], "critic": {"name": "iqn", "head_hidden_sizes": [8]}}, "linear head"),
+])
+def test_bad_seed_settings_are_refused(settings, message):
+    with pytest.raises(ConfigError, match=message):
+        validate_seeds(_cfg(**settings))
+    assert validate_seeds(_cfg(seeds=[0, 1], alpha=[0.1, 0.5])) == [0, 1]
+
+
+def test_a_bad_per_run_value_is_refused_before_work(tmp_path):
+    out = _run(["seeds=[0,1]", "alpha=[0.5,1.5]", f"hydra.run.dir={tmp_path}"], expect=1)
+    assert "alpha=1.5 is not allowed" in out.stderr
+    assert not list(tmp_path.glob("*/checkpoint.pt"))

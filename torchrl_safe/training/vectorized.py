@@ -1,0 +1,251 @@
+"""S off-policy runs in one process: per-run trainers, one batched update (issue 16).
+
+:class:`VectorizedOffPolicyTrainer` drives ``S`` :class:`~torchrl_safe.training.OffPolicyTrainer` s in
+lockstep: each run keeps its own env, collector, replay buffer, counters, log, checkpoint and
+evaluation; the gradient steps of all runs are one :class:`~torchrl_safe.objectives.VectorizedWCSAC`
+update on the ``S`` sampled batches stacked to ``[S, B]``. The stacked parameters are the truth while
+training; the actors are copied into the runs' modules after every update phase (collection uses them)
+and everything (networks, targets, weights, each run's Adam moments) before a checkpoint or an
+evaluation, so each run's ``checkpoint.pt`` is the checkpoint of a single run.
+
+The runs' batches are collected one run after the other (each run has its own env built with its own
+seed), not as one ``[S, B]`` env. The process has one torch generator: the runs' random draws come from
+one stream (every run's checkpoint saves it), so a run is distributed as the single run with its seed
+but is not the same numbers.
+
+Resume: every run continues from its own checkpoint; all of them must be at the same frame count
+(they are written at the same batch boundary, one after the other; before overwriting, the previous
+checkpoint of each run is kept as ``checkpoint.prev.pt`` so that a kill between two runs' writes leaves
+a common frame count to continue from).
+
+:func:`run_configs` turns a recipe config with ``seeds=[...]`` (and optional per-run ``alpha`` /
+``cost_limit`` lists) into the per-run configs and per-run directories laid out as a Hydra multirun's
+(``<run_dir>/<override dirname>/.hydra/{config,overrides}.yaml``), so ``recipes/aggregate.py
+sweep_dir=<run_dir>`` summarises them unchanged.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from omegaconf import OmegaConf
+
+from torchrl_safe.io import atomic_write_text
+from torchrl_safe.training.checkpoint import CHECKPOINT_NAME, CheckpointError, read_checkpoint, set_rng_state
+from torchrl_safe.training.config import ConfigError
+from torchrl_safe.training.hydra_support import run_name
+from torchrl_safe.training.off_policy import OffPolicyTrainer
+
+PER_RUN_KEYS = ("alpha", "cost_limit")
+"""Settings that may be a list with one value per run (the maths is per run)."""
+PREVIOUS_NAME = "checkpoint.prev.pt"
+# Hydra's override_dirname leaves these out of run directory names (conf/wcsac.yaml hydra.job.config)
+_EXCLUDED = ("resume", "eval_episodes", "logger", "threads")
+
+
+def _plain(value):
+    return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+
+
+def validate_seeds(cfg) -> list[int] | None:
+    """Check ``seeds`` and the per-run lists (raises :class:`ConfigError`); returns the seeds or None."""
+    seeds = _plain(cfg.get("seeds"))
+    lists = {k: _plain(cfg.get(k)) for k in PER_RUN_KEYS if isinstance(_plain(cfg.get(k)), list)}
+    if seeds is None:
+        if lists:
+            key, value = next(iter(lists.items()))
+            raise ConfigError(f"{key}={value} is not allowed: a list gives one value per run, which needs "
+                              f"seeds=[...] (e.g. seeds=[0,1,2] {key}=[...] with 3 entries); otherwise give one number.")
+        return None
+    if (not isinstance(seeds, list) or not seeds
+            or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds)):
+        raise ConfigError(f"seeds={seeds!r} is not allowed: it must be a non-empty list of non-negative integers, "
+                          "e.g. seeds=[0,1,2,3,4] (or null for one run with seed=...).")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds={seeds} is not allowed: the seeds must differ (each names its run's directory).")
+    for key, value in lists.items():
+        if len(value) != len(seeds):
+            raise ConfigError(f"{key}={value} is not allowed: it has {len(value)} entries for {len(seeds)} seeds "
+                              f"{seeds}; give one value per seed, or one number for all.")
+    if cfg["algo"]["name"] != "sac_lag":
+        raise ConfigError(f"seeds={seeds} is not allowed with algo={cfg['algo']['name']}: the vectorized runs are "
+                          "WCSAC / SAC-Lag runs (algo=sac_lag); run other algorithms as a Hydra sweep (-m seed=...).")
+    if cfg["critic"]["name"] == "iqn" and list(_plain(cfg["critic"].get("head_hidden_sizes", [])) or []):
+        raise ConfigError(f"critic.head_hidden_sizes={_plain(cfg['critic']['head_hidden_sizes'])} is not allowed "
+                          "with seeds=[...]: the vectorized quantile critic needs a linear head "
+                          "(critic.head_hidden_sizes=[]); run a Hydra sweep (-m seed=...) for this network.")
+    return seeds
+
+
+def _override_key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def _format(value) -> str:
+    return OmegaConf.to_yaml(OmegaConf.create({"v": value})).strip()[3:] if isinstance(value, (list, dict)) \
+        else str(value)
+
+
+def run_configs(cfg, task_overrides: Sequence[str], run_dir) -> list[tuple[object, Path, list[str]]]:
+    """``[(config, directory, overrides)]`` of each run of a ``seeds=[...]`` launch.
+
+    Run ``s`` has ``seed`` = its seed, ``seeds = None`` and the ``s``-th entry of each per-run list;
+    its overrides are the launch's with ``seeds=...`` replaced by ``seed=<s>`` (and the lists by their
+    entries), and its directory is ``run_dir/<override dirname>``, as a Hydra multirun names it.
+    """
+    seeds = _plain(cfg.seeds)
+    lists = {k: _plain(cfg.get(k)) for k in PER_RUN_KEYS if isinstance(_plain(cfg.get(k)), list)}
+    drop = {"seeds", "seed", *lists}
+    base = [o for o in task_overrides if _override_key(o) not in drop]
+    out = []
+    for i, seed in enumerate(seeds):
+        run_cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        run_cfg.seeds = None
+        run_cfg.seed = int(seed)
+        per = [f"seed={seed}"]
+        for key, values in lists.items():
+            run_cfg[key] = values[i]
+            per.append(f"{key}={_format(values[i])}")
+        overrides = base + per
+        shown = sorted(o for o in overrides if _override_key(o).split(".")[0] not in _EXCLUDED)
+        name = run_name("__".join(o.replace("=", "-", 1) for o in shown))
+        out.append((run_cfg, Path(run_dir) / name, overrides))
+    return out
+
+
+def write_run_files(run_cfg, run_dir: Path, overrides: Sequence[str]) -> Path:
+    """``.hydra/config.yaml`` and ``overrides.yaml`` of one run (as Hydra writes them); returns the ``.hydra`` dir."""
+    hydra_dir = Path(run_dir) / ".hydra"
+    hydra_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(hydra_dir / "config.yaml", OmegaConf.to_yaml(run_cfg))
+    atomic_write_text(hydra_dir / "overrides.yaml", OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
+    return hydra_dir
+
+
+def _frames(path: Path) -> int | None:
+    if not path.exists():
+        return None
+    return int(read_checkpoint(path, mmap=True)["header"]["frames"])
+
+
+def common_resume_frames(run_dirs: Sequence[Path]) -> int:
+    """The frame count every run can continue from (its ``checkpoint.pt`` or its ``checkpoint.prev.pt``).
+
+    Puts the previous checkpoint back where a run is one checkpoint ahead of another (a kill between
+    two runs' writes); raises :class:`CheckpointError` when there is no common frame count.
+    """
+    options = []
+    for d in run_dirs:
+        frames = {f: p for p in (d / CHECKPOINT_NAME, d / PREVIOUS_NAME) if (f := _frames(p)) is not None}
+        if not frames:
+            raise CheckpointError(f"resume=true but {d} has no checkpoint; run once without resume first.")
+        options.append(frames)
+    common = set.intersection(*(set(o) for o in options))
+    if not common:
+        listed = "; ".join(f"{d.name}: {sorted(o)}" for d, o in zip(run_dirs, options))
+        raise CheckpointError(f"resume=true but the runs' checkpoints have no frame count in common ({listed}).")
+    target = max(common)
+    for d, o in zip(run_dirs, options):
+        if o[target].name != CHECKPOINT_NAME:  # this run got one checkpoint further: continue from the previous
+            os.replace(o[target], d / CHECKPOINT_NAME)
+    return target
+
+
+class VectorizedOffPolicyTrainer:
+    """Train ``S`` runs (``trainers``, one per run) with one batched update per gradient step.
+
+    Args:
+        trainers: per-run :class:`OffPolicyTrainer` s whose ``loss`` es are ``group.losses`` (in order)
+            and whose ``optimizer`` s are built from them; their schedules must be equal.
+        group: the :class:`~torchrl_safe.objectives.VectorizedWCSAC` over their losses.
+    """
+
+    def __init__(self, trainers: Sequence[OffPolicyTrainer], group):
+        self.trainers = list(trainers)
+        self.group = group
+        if [t.loss for t in self.trainers] != list(group.losses):
+            raise ValueError("VectorizedOffPolicyTrainer: the trainers' losses must be the group's, in order.")
+        if len({repr(t.schedule) for t in self.trainers}) != 1:
+            raise ValueError("VectorizedOffPolicyTrainer: the runs' schedules differ.")
+        self.schedule = self.trainers[0].schedule
+        for t in self.trainers:
+            t.save_checkpoint = self._keeping_previous(t)
+
+    def _keeping_previous(self, trainer: OffPolicyTrainer):
+        save = trainer.save_checkpoint
+
+        def save_keeping_previous():
+            path = Path(trainer.checkpointer.path)
+            if path.exists():
+                os.replace(path, path.with_name(PREVIOUS_NAME))
+            return save()
+
+        return save_keeping_previous
+
+    @property
+    def optimizers(self):
+        return [t.optimizer for t in self.trainers]
+
+    def train(self, resume: bool = False) -> "VectorizedOffPolicyTrainer":
+        trainers = self.trainers
+        if resume:
+            common_resume_frames([Path(t.run_dir) for t in trainers])
+            for t in trainers:
+                t.load_checkpoint()
+                t.good_checkpoint = t.checkpointer.path
+            rng = trainers[-1]._resume_state["rng"]
+            self.group.load_runs(self.optimizers)
+        collectors = []
+        try:
+            for t in trainers:
+                collectors.append(t.start_collector())
+            if resume:  # each restored collector set its run's saved RNG state: the same one, saved at one boundary
+                set_rng_state(rng)
+            if all(c is None for c in collectors):
+                return self
+            if any(c is None for c in collectors):
+                raise CheckpointError("resume=true but some runs have finished and others not; their "
+                                      "checkpoints are at different frame counts.")
+            for batches in zip(*collectors):
+                for t, batch in zip(trainers, batches):
+                    t.collect(batch)
+                windows = self._update() if all(t.update_due() for t in trainers) else [None] * len(trainers)
+                if any(t.checkpoint_due() for t in trainers) or self._eval_due():
+                    self.group.write_back(self.optimizers)
+                for t, window in zip(trainers, windows):
+                    t.after_update(window)
+            self.group.write_back(self.optimizers)
+            for t in trainers:
+                t.save_checkpoint()
+        finally:
+            for t in trainers:
+                t.close()
+        return self
+
+    def _eval_due(self) -> bool:
+        t = self.trainers[0]
+        s = self.schedule
+        return bool(s.eval_every) and t.evaluate is not None and t.frames // s.eval_every > t._last_eval
+
+    def _update(self) -> list[dict]:
+        group, trainers = self.group, self.trainers
+        totals: dict[str, torch.Tensor] = {}
+        n = self.schedule.updates_per_batch
+        for _ in range(n):
+            batch = torch.stack([t.replay.sample() for t in trainers])
+            out = group.update(batch)
+            total = sum(out[k] for k in out if k.startswith("loss"))  # [S]
+            if not bool(torch.isfinite(total).all()):
+                s = int((~torch.isfinite(total)).nonzero()[0])
+                t = trainers[s]
+                t.guard.check_loss(total[s], {k: v[s] for k, v in out.items()}, t.frames, t.updates + 1)
+            for k, v in out.items():
+                totals[k] = totals[k] + v if k in totals else v
+        group.write_actors()
+        for t in trainers:
+            t.updates += n
+        means = {k: (v / max(1, n)).tolist() for k, v in totals.items()}
+        return [{k: v[s] for k, v in means.items()} for s in range(len(trainers))]
