@@ -195,6 +195,15 @@ class VectorizedWCSAC(nn.Module):
         self.register_buffer("cvar_coefficient", torch.tensor([gaussian_cvar_coefficient(a) for a in self.alphas]))
         self.losses = losses  # the per-run modules (a plain list: not submodules, their state is theirs)
         self._keys = first.tensor_keys
+        k, obs = self._keys, first._fast_actor.in_key
+        self.in_keys = [obs, k.action, ("next", obs), ("next", k.reward), ("next", k.terminated), ("next", k.cost)]
+        """The batch entries :meth:`forward` reads."""
+        _check(set(self._q_in_keys) == {obs, k.action} and len(self._q_in_keys) == 2,
+               f"the reward critic reads {self._q_in_keys}; the vectorized path needs the actor's input {obs!r} "
+               f"and the action {k.action!r}.")
+        c_in = list(critic._input_keys if self.critic_kind == "iqn" else critic._fn.in_keys)
+        _check(c_in == [obs, k.action], f"the cost critic reads {c_in}; the vectorized path needs [{obs!r}, "
+                                        f"{k.action!r}] in that order.")
         self.optimizer = self._build_optimizer()
 
     # -- plumbing ----------------------------------------------------------------------------

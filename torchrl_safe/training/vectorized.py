@@ -32,6 +32,7 @@ from typing import Sequence
 
 import torch
 from omegaconf import OmegaConf
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
 
 from torchrl_safe.io import atomic_write_text
 from torchrl_safe.training.checkpoint import CHECKPOINT_NAME, CheckpointError, read_checkpoint, set_rng_state
@@ -171,6 +172,7 @@ class VectorizedOffPolicyTrainer:
         if len({repr(t.schedule) for t in self.trainers}) != 1:
             raise ValueError("VectorizedOffPolicyTrainer: the runs' schedules differ.")
         self.schedule = self.trainers[0].schedule
+        self._fast = self._fast_replays()
         for t in self.trainers:
             t.save_checkpoint = self._keeping_previous(t)
 
@@ -230,12 +232,37 @@ class VectorizedOffPolicyTrainer:
         s = self.schedule
         return bool(s.eval_every) and t.evaluate is not None and t.frames // s.eval_every > t._last_eval
 
+    def _fast_replays(self) -> bool:
+        from torchrl.data import TensorDictReplayBuffer
+        from torchrl.data.replay_buffers.samplers import RandomSampler
+
+        return all(type(t.replay) is TensorDictReplayBuffer and type(t.replay._sampler) is RandomSampler
+                   and (t.replay._transform is None or len(t.replay._transform) == 0)
+                   and is_tensor_collection(getattr(t.replay._storage, "_storage", None)) for t in self.trainers)
+
+    def sample(self) -> TensorDictBase:
+        """One batch from each run's replay, stacked to ``[S, B]``.
+
+        Uniform buffers are read directly: the same index draw as ``replay.sample()`` (``RandomSampler``,
+        same random numbers), then only the entries the loss reads, gathered per run and stacked (the
+        generic ``sample()`` + ``torch.stack`` costs about as much as the batched update at Spy size).
+        """
+        trainers = self.trainers
+        if not self._fast:
+            return torch.stack([t.replay.sample() for t in trainers])
+        idx = [t.replay._storage._rand_given_ndim(t.replay._batch_size) for t in trainers]
+        stores = [t.replay._storage._storage for t in trainers]
+        out = TensorDict(batch_size=[len(trainers), idx[0].shape[0]])
+        for key in self.group.in_keys:
+            out.set(key, torch.stack([st.get(key)[i] for st, i in zip(stores, idx)]))
+        return out
+
     def _update(self) -> list[dict]:
         group, trainers = self.group, self.trainers
         totals: dict[str, torch.Tensor] = {}
         n = self.schedule.updates_per_batch
         for _ in range(n):
-            batch = torch.stack([t.replay.sample() for t in trainers])
+            batch = self.sample()
             out = group.update(batch)
             total = sum(out[k] for k in out if k.startswith("loss"))  # [S]
             if not bool(torch.isfinite(total).all()):
