@@ -140,7 +140,10 @@ def main(cfg: DictConfig) -> dict | list:
         built = [build_run(run_cfg, d, progress=False) for run_cfg, d, _ in runs]
         group = VectorizedWCSAC([r["loss"] for r in built], lr=cfg.algo.lr, tau=cfg.algo.tau)
         try:
-            VectorizedOffPolicyTrainer([r["trainer"] for r in built], group).train(resume=cfg.resume)
+            num_envs = len(runs) * int(cfg.env.get("num_envs", 1))
+            VectorizedOffPolicyTrainer([r["trainer"] for r in built], group,  # one env [S * num_envs]
+                                       make_batched_env=lambda seed: build_env(cfg.env, seed=seed, num_envs=num_envs),
+                                       ).train(resume=cfg.resume)
         except FileFormatError as err:
             raise SystemExit(f"Refused: {err}") from None
         return [finish_run(r) for r in built]

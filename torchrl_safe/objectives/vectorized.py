@@ -37,6 +37,7 @@ import math
 from typing import Callable, Sequence
 
 import torch
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from torchrl_safe.modules.quantile_network import EMBEDDING_ACTIVATIONS, cosine_table
@@ -69,6 +70,21 @@ def stacked_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | N
 def _check(cond: bool, message: str) -> None:
     if not cond:
         raise ValueError(f"VectorizedWCSAC: {message}")
+
+
+class GroupSampler(TensorDictModuleBase):
+    """The collection policy of a batched env ``[S * B]``: run ``s``'s actor on its ``B`` rows (a random draw)."""
+
+    def __init__(self, group: "VectorizedWCSAC"):
+        super().__init__()
+        self.group = [group]  # not a submodule
+        fa = group.losses[0]._fast_actor
+        self.in_keys = [fa.in_key]
+        self.out_keys = [group.losses[0].tensor_keys.action]
+
+    def forward(self, tensordict):
+        tensordict.set(self.out_keys[0], self.group[0].sample_actions(tensordict.get(self.in_keys[0])))
+        return tensordict
 
 
 class VectorizedWCSAC(nn.Module):
@@ -269,6 +285,18 @@ class VectorizedWCSAC(nn.Module):
     def _q_inputs(self, obs, action):
         key = self._keys.action
         return [action if k == key else obs for k in self._q_in_keys]
+
+    @torch.no_grad()
+    def sample_actions(self, observation: torch.Tensor) -> torch.Tensor:
+        r"""Collection actions :math:`a = m + h\tanh(\mu_s + \sigma_s\epsilon)` for ``[S * B, obs]`` rows (run ``s``'s
+        actor on rows ``s*B .. (s+1)*B - 1``), as :class:`~torchrl_safe.modules.TanhNormalSampler` draws them."""
+        S = self.num_runs
+        obs = observation.reshape(S, -1, observation.shape[-1])
+        loc, scale = self._actor_fn(self._plist(self._actor_slots, detach=True), obs)
+        fa = self.losses[0]._fast_actor
+        low, high = fa.low.to(loc), fa.high.to(loc)
+        action = torch.tanh(loc + scale * torch.randn_like(loc)) * ((high - low) / 2) + (high + low) / 2
+        return action.reshape(*observation.shape[:-1], action.shape[-1])
 
     # -- the quantile critic (linear head, see QuantileNetworkParts.quantiles) -------------------
     def _iqn_groups(self, plist):

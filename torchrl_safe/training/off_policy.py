@@ -240,9 +240,16 @@ class OffPolicyTrainer:
             self.good_checkpoint = self.checkpointer.path
         return self.start_collector()
 
-    def start_collector(self):
-        """Build the env and the collector for the frames still missing (``None`` if none are)."""
+    def start_collector(self, make_env: Callable | None = None, policy: Callable | None = None, runs: int = 1):
+        """Build the env and the collector for the frames still missing (``None`` if none are).
+
+        ``make_env``, ``policy`` and ``runs`` build the collector of ``runs`` runs in one batched env instead
+        (a :class:`~torchrl_safe.training.vectorized.VectorizedOffPolicyTrainer`): its frame counts are
+        ``runs`` times this run's.
+        """
         s = self.schedule
+        make_env = make_env or self.make_env
+        policy = policy or self.policy
         remaining = s.total_frames - self.frames
         if remaining <= 0:
             return None
@@ -253,13 +260,13 @@ class OffPolicyTrainer:
                 f"{self.run_dir}: the checkpoint holds no env/collector state (the env cannot be saved), so the "
                 f"resumed run uses a freshly seeded env (seed {self.seed} + 7919 * {self.resumes}) and will differ "
                 "from an uninterrupted run.", stacklevel=2)
-        env = self.make_env(self.seed if saved is None or exact else self.seed + 7919 * self.resumes)
+        env = make_env(self.seed if saved is None or exact else self.seed + 7919 * self.resumes)
         if not supports_state(env):
             warnings.warn(f"{type(env).__name__} cannot save its state: a resumed run will not be exact.",
                           stacklevel=2)
         if exact:  # the same collector as the interrupted run, continued from its last batch boundary
-            collector = Collector(env, self.policy, frames_per_batch=s.frames_per_batch, total_frames=s.total_frames,
-                                  init_random_frames=s.init_random_frames)
+            collector = Collector(env, policy, frames_per_batch=runs * s.frames_per_batch,
+                                  total_frames=runs * s.total_frames, init_random_frames=runs * s.init_random_frames)
             try:
                 set_env_state(env, saved["env"])
                 self._restore_collector(collector, saved["collector"])
@@ -272,20 +279,25 @@ class OffPolicyTrainer:
         else:
             collector = Collector(
                 env,
-                self.policy,
-                frames_per_batch=s.frames_per_batch,
-                total_frames=remaining,
-                init_random_frames=max(0, s.init_random_frames - self.frames),
+                policy,
+                frames_per_batch=runs * s.frames_per_batch,
+                total_frames=runs * remaining,
+                init_random_frames=runs * max(0, s.init_random_frames - self.frames),
             )
         self._env, self._collector = env, collector
         self._resume_state = None
+        self.begin()
+        return collector
+
+    def begin(self) -> None:
+        """Start the progress bar and the log/eval/checkpoint counters (the collector is built)."""
+        s = self.schedule
         self._bar = tqdm(total=s.total_frames, initial=self.frames, disable=not self.progress, dynamic_ncols=True,
                          desc="train")
         self._last_log = self.frames // s.log_every
         self._last_eval = self.frames // s.eval_every if s.eval_every else 0
         self._last_ckpt = self.frames // s.checkpoint_every if s.checkpoint_every else 0
         self._window: dict[str, float] = {}
-        return collector
 
     def collect(self, batch: TensorDictBase) -> None:
         """Count, store and record one collected batch."""

@@ -162,9 +162,12 @@ class VectorizedOffPolicyTrainer:
         trainers: per-run :class:`OffPolicyTrainer` s whose ``loss`` es are ``group.losses`` (in order)
             and whose ``optimizer`` s are built from them; their schedules must be equal.
         group: the :class:`~torchrl_safe.objectives.VectorizedWCSAC` over their losses.
+        make_batched_env: ``make_batched_env(seed)`` builds one env of batch ``[S * B]`` (run ``s`` on rows
+            ``s*B ..``), collected with :class:`~torchrl_safe.objectives.vectorized.GroupSampler`; every run's
+            checkpoint then holds the shared env's state. ``None``: each run collects in its own env.
     """
 
-    def __init__(self, trainers: Sequence[OffPolicyTrainer], group):
+    def __init__(self, trainers: Sequence[OffPolicyTrainer], group, make_batched_env=None):
         self.trainers = list(trainers)
         self.group = group
         if [t.loss for t in self.trainers] != list(group.losses):
@@ -173,6 +176,7 @@ class VectorizedOffPolicyTrainer:
             raise ValueError("VectorizedOffPolicyTrainer: the runs' schedules differ.")
         self.schedule = self.trainers[0].schedule
         self._fast = self._fast_replays()
+        self.make_batched_env = make_batched_env
         for t in self.trainers:
             t.save_checkpoint = self._keeping_previous(t)
 
@@ -202,8 +206,11 @@ class VectorizedOffPolicyTrainer:
             self.group.load_runs(self.optimizers)
         collectors = []
         try:
-            for t in trainers:
-                collectors.append(t.start_collector())
+            if self.make_batched_env is not None:
+                collectors = self._start_batched()
+            else:
+                for t in trainers:
+                    collectors.append(t.start_collector())
             if resume:  # each restored collector set its run's saved RNG state: the same one, saved at one boundary
                 set_rng_state(rng)
             if all(c is None for c in collectors):
@@ -212,6 +219,8 @@ class VectorizedOffPolicyTrainer:
                 raise CheckpointError("resume=true but some runs have finished and others not; their "
                                       "checkpoints are at different frame counts.")
             for batches in zip(*collectors):
+                if len(batches) == 1 and len(trainers) > 1:  # one batched env [S * B, T]: run s's rows
+                    batches = batches[0].reshape(len(trainers), -1, *batches[0].shape[1:]).unbind(0)
                 for t, batch in zip(trainers, batches):
                     t.collect(batch)
                 windows = self._update() if all(t.update_due() for t in trainers) else [None] * len(trainers)
@@ -223,9 +232,27 @@ class VectorizedOffPolicyTrainer:
             for t in trainers:
                 t.save_checkpoint()
         finally:
+            shut = set()
             for t in trainers:
+                if t._collector is not None and id(t._collector) in shut:  # the shared collector: shut down once
+                    t._collector = None
+                elif t._collector is not None:
+                    shut.add(id(t._collector))
                 t.close()
         return self
+
+    def _start_batched(self) -> list:
+        """One collector over one batched env for all runs (built by run 0, shared by every trainer)."""
+        from torchrl_safe.objectives.vectorized import GroupSampler
+
+        first, *rest = self.trainers
+        collector = first.start_collector(self.make_batched_env, GroupSampler(self.group), runs=len(self.trainers))
+        if collector is None:
+            return [None] * len(self.trainers)
+        for t in rest:
+            t._env, t._collector, t._resume_state = first._env, collector, None
+            t.begin()
+        return [collector]
 
     def _eval_due(self) -> bool:
         t = self.trainers[0]
