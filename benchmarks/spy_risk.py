@@ -11,8 +11,11 @@ seeds, and how many seeds meet the constraint. It saves
 * ``figure_4_6.png`` (with ``--grid``, alpha in {0.1, 0.2, ..., 1.0}): CVaR_alpha and ER
   against alpha, error bars = std over seeds.
 
-Runs whose directory already holds ``eval.json`` are not repeated, so the script can be
-stopped and started again, and subsets can be run first::
+The seeds of one (variant, critic, alpha) train in one process by default (``recipes/wcsac.py
+seeds=[...]``, one batched update for all seeds, issue 16), in ``<out>/<variant>-<critic>-a<alpha>-seeds<0_1_..>/``
+with one subdirectory per seed; ``--processes`` runs one process per seed instead (``<out>/<...>-s<seed>``).
+A stopped group is resumed (``resume=true``) by the next launch. Runs whose directory already holds
+``eval.json`` are not repeated, so the script can be stopped and started again, and subsets can be run first::
 
     PYTHONPATH=. python benchmarks/spy_risk.py --variants spy_bimodal --critics iqn --alphas 0.1 --jobs 2
     PYTHONPATH=. python benchmarks/spy_risk.py --aggregate-only      # table + figures of what exists
@@ -52,6 +55,31 @@ def run_dir(out: Path, variant: str, critic: str, alpha: float, seed: int) -> Pa
     return out / f"{variant}-{critic}-a{alpha:g}-s{seed}"
 
 
+def group_dir(out: Path, variant: str, critic: str, alpha: float, seeds=()) -> Path:
+    return out / f"{variant}-{critic}-a{alpha:g}-seeds{'_'.join(map(str, seeds))}"
+
+
+def find_run(out: Path, variant: str, critic: str, alpha: float, seed: int) -> Path:
+    """The directory of a run: its own (``--processes``) or its seed's subdirectory of the group directory."""
+    own = run_dir(out, variant, critic, alpha, seed)
+    if (own / "eval.json").exists():
+        return own
+    for cfg in sorted(out.glob(f"{group_dir(out, variant, critic, alpha).name}*/*/.hydra/config.yaml")):
+        if f"\nseed: {seed}\n" in cfg.read_text():
+            return cfg.parent.parent
+    return own
+
+
+def group_command(variant, critic, alpha, seeds, frames, episodes, directory, extra):
+    resume = ["resume=true"] if list(directory.glob("*/checkpoint.pt")) else []
+    return [
+        sys.executable, str(REPO / "recipes" / "wcsac.py"),
+        f"env={variant}", f"critic={critic}", f"alpha={alpha:g}", f"seeds=[{','.join(map(str, seeds))}]",
+        f"total_frames={frames}", f"eval_episodes={episodes}", "threads=1",
+        f"hydra.run.dir={directory}", *resume, *extra,
+    ]
+
+
 def command(variant, critic, alpha, seed, frames, episodes, directory, extra):
     return [
         sys.executable, str(REPO / "recipes" / "wcsac.py"),
@@ -69,14 +97,16 @@ def launch_all(jobs, n_parallel: int, log_dir: Path):
             name, argv = pending.pop(0)
             log = open(log_dir / f"{name}.log", "w")
             print(f"[start] {name}", flush=True)
-            running.append((name, subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, cwd=REPO), log))
+            running.append((name, subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, cwd=REPO), log,
+                            time.time()))
         time.sleep(5)
         for item in list(running):
-            name, proc, log = item
+            name, proc, log, started = item
             if proc.poll() is not None:
                 log.close()
                 running.remove(item)
-                status = "done" if proc.returncode == 0 else f"FAILED (rc {proc.returncode}, see {log.name})"
+                wall = f" in {time.time() - started:.0f} s"
+                status = ("done" + wall) if proc.returncode == 0 else f"FAILED (rc {proc.returncode}, see {log.name})"
                 if proc.returncode != 0:
                     failed.append(name)
                 print(f"[{status}] {name}", flush=True)
@@ -116,7 +146,7 @@ def aggregate(out: Path, variants, critics, alphas, seeds):
         d = LIMIT[variant]
         for critic in critics:
             for alpha in alphas:
-                found = [r for s in seeds if (r := load(run_dir(out, variant, critic, alpha, s), alpha)) is not None]
+                found = [r for s in seeds if (r := load(find_run(out, variant, critic, alpha, s), alpha)) is not None]
                 results[(variant, critic, alpha)] = found
                 if not found:
                     continue
@@ -227,7 +257,9 @@ def main():
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--frames", type=int, default=30_000)
     parser.add_argument("--eval-episodes", type=int, default=10_000)
-    parser.add_argument("--jobs", type=int, default=2, help="training runs at once")
+    parser.add_argument("--jobs", type=int, default=2, help="training processes at once")
+    parser.add_argument("--processes", action="store_true",
+                        help="one process per seed (default: the seeds of a setting in one process, seeds=[...])")
     parser.add_argument("--out", type=Path, default=REPO / "outputs" / "spy_risk")
     parser.add_argument("--aggregate-only", action="store_true", help="no training: table and figures of finished runs")
     parser.add_argument("overrides", nargs="*", help="extra recipe overrides, e.g. critic.fractions=random_width")
@@ -245,11 +277,17 @@ def main():
         for variant in args.variants:
             for critic in args.critics:
                 for alpha in alphas:
-                    for seed in seeds:
+                    missing = [s for s in seeds
+                               if not (find_run(args.out, variant, critic, alpha, s) / "eval.json").exists()]
+                    if missing and not args.processes:
+                        d = group_dir(args.out, variant, critic, alpha, missing)
+                        jobs.append((d.name, group_command(variant, critic, alpha, missing, args.frames,
+                                                           args.eval_episodes, d, args.overrides)))
+                        continue
+                    for seed in missing:
                         d = run_dir(args.out, variant, critic, alpha, seed)
-                        if not (d / "eval.json").exists():
-                            argv = command(variant, critic, alpha, seed, args.frames, args.eval_episodes, d, args.overrides)
-                            jobs.append((d.name, argv))
+                        argv = command(variant, critic, alpha, seed, args.frames, args.eval_episodes, d, args.overrides)
+                        jobs.append((d.name, argv))
         print(f"{len(jobs)} runs to train ({args.jobs} at once), results in {args.out}")
         failed = launch_all(jobs, args.jobs, args.out)
         if failed:
