@@ -175,3 +175,25 @@ def test_refuses_unsupported_groups():
     group = VectorizedWCSAC([a, _loss(3, "expected", 1.0, 0.5, 0.0)], lr=1e-3)
     with pytest.raises(ValueError, match=r"expected a batch \[S=2, B\]"):
         group(_batch(0))
+
+
+def test_moved_group_keeps_its_state_and_computes_the_same():
+    """``.to()`` moves the stacked parameters, the targets and the Adam state (the path ``.to("cuda")`` takes)."""
+    runs = [_loss(s, "iqn", 0.5, 0.5, 1.0, share_fractions=True, num_quantiles=4, num_target_quantiles=4,
+                  num_cvar_quantiles=4, embedding_dim=6) for s in range(2)]
+    group = VectorizedWCSAC(runs, lr=1e-3)
+    batch = torch.stack([_batch(0), _batch(1)])
+    group.update(batch, _fixed_noise)
+    moved = VectorizedWCSAC(runs, lr=1e-3)
+    moved.load_state_dict(group.state_dict())
+    moved.target_q_params = [t.clone() for t in group.target_q_params]
+    moved.target_c_params = [t.clone() for t in group.target_c_params]
+    moved.optimizer.load_state_dict(group.optimizer.state_dict())
+    moved.to(torch.float64)
+    assert all(t.dtype == torch.float64 for t in moved.target_q_params + moved.target_c_params)
+    assert moved.optimizer.state_dict()["state"][0]["exp_avg"].dtype == torch.float64
+    a = group.update(batch, _fixed_noise)
+    b = moved.update(batch, lambda kind, shape, like: _fixed_noise(kind, shape, like).double())
+    for key in LOSS_KEYS:
+        torch.testing.assert_close(b[key].float(), a[key], rtol=1e-4, atol=1e-5)
+    assert moved.sample_actions(torch.zeros(2 * 3, OBS)).dtype == torch.float32  # actions come back as the env's

@@ -291,12 +291,13 @@ class VectorizedWCSAC(nn.Module):
         r"""Collection actions :math:`a = m + h\tanh(\mu_s + \sigma_s\epsilon)` for ``[S * B, obs]`` rows (run ``s``'s
         actor on rows ``s*B .. (s+1)*B - 1``), as :class:`~torchrl_safe.modules.TanhNormalSampler` draws them."""
         S = self.num_runs
-        obs = observation.reshape(S, -1, observation.shape[-1])
+        param = self.params[0]
+        obs = observation.reshape(S, -1, observation.shape[-1]).to(param.device, param.dtype)
         loc, scale = self._actor_fn(self._plist(self._actor_slots, detach=True), obs)
         fa = self.losses[0]._fast_actor
         low, high = fa.low.to(loc), fa.high.to(loc)
         action = torch.tanh(loc + scale * torch.randn_like(loc)) * ((high - low) / 2) + (high + low) / 2
-        return action.reshape(*observation.shape[:-1], action.shape[-1])
+        return action.reshape(*observation.shape[:-1], action.shape[-1]).to(observation)  # back where the env is
 
     # -- the quantile critic (linear head, see QuantileNetworkParts.quantiles) -------------------
     def _iqn_groups(self, plist):
@@ -346,8 +347,11 @@ class VectorizedWCSAC(nn.Module):
         _check(td.batch_size[0] == S and td.batch_dims == 2,
                f"expected a batch [S={S}, B], got {tuple(td.batch_size)}.")
 
-        def col(x):
-            return x.reshape(S, td.batch_size[1], -1)
+        param = self.params[0]
+
+        def col(x):  # [S, B, d] where the parameters are (a CPU replay feeding a CUDA update is moved here)
+            x = x.reshape(S, td.batch_size[1], -1)
+            return x.to(param.device, param.dtype) if x.is_floating_point() else x.to(param.device)
 
         obs_key = self.losses[0]._fast_actor.in_key
         return (col(td.get(obs_key)), col(td.get(k.action)), col(nxt.get(obs_key)), col(nxt.get(k.reward)),
