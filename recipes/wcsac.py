@@ -137,7 +137,7 @@ def main(cfg: DictConfig) -> dict | list:
                 common_resume_frames([d for _, d, _ in runs])
             except FileFormatError as err:
                 raise SystemExit(f"Refused: {err}") from None
-        built = [build_run(run_cfg, d, progress=False) for run_cfg, d, _ in runs]
+        built = [build_run(run_cfg, d, progress=i == 0) for i, (run_cfg, d, _) in enumerate(runs)]  # run 0's bar
         group = VectorizedWCSAC([r["loss"] for r in built], lr=cfg.algo.lr, tau=cfg.algo.tau)
         try:
             num_envs = len(runs) * int(cfg.env.get("num_envs", 1))

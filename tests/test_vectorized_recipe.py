@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 
 from tests.conftest import TINY
 from torchrl_safe.training.config import ConfigError
-from torchrl_safe.training.vectorized import validate_seeds
+from torchrl_safe.training.vectorized import run_configs, validate_seeds
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPE = [sys.executable, str(REPO / "recipes" / "wcsac.py"), "critic=iqn", *TINY]
@@ -131,6 +131,16 @@ def test_bad_seed_settings_are_refused(settings, message):
     with pytest.raises(ConfigError, match=message):
         validate_seeds(_cfg(**settings))
     assert validate_seeds(_cfg(seeds=[0, 1], alpha=[0.1, 0.5])) == [0, 1]
+
+
+def test_run_configs_lay_out_a_multirun(tmp_path):
+    cfg = _cfg(seeds=[4, 7], alpha=[0.1, 0.5], cost_limit=2.0, seed=0)
+    runs = run_configs(cfg, ["seeds=[4,7]", "alpha=[0.1,0.5]", "critic=iqn", "threads=1"], tmp_path)
+    assert [(c.seed, c.alpha, c.cost_limit, c.seeds) for c, _, _ in runs] == [(4, 0.1, 2.0, None), (7, 0.5, 2.0, None)]
+    assert runs[0][2] == ["critic=iqn", "threads=1", "seed=4", "alpha=0.1"]
+    assert runs[1][1] == tmp_path / "alpha-0.5__critic-iqn__seed-7"  # threads is left out, as in Hydra's dirname
+    with pytest.raises(ConfigError, match="seed=3 is not allowed with seeds"):
+        run_configs(cfg, ["seeds=[4,7]", "seed=3"], tmp_path)
 
 
 def test_a_bad_per_run_value_is_refused_before_work(tmp_path):

@@ -98,8 +98,11 @@ def run_configs(cfg, task_overrides: Sequence[str], run_dir) -> list[tuple[objec
     entries), and its directory is ``run_dir/<override dirname>``, as a Hydra multirun names it.
     """
     seeds = _plain(cfg.seeds)
+    given = [o for o in task_overrides if _override_key(o) == "seed"]
+    if given:
+        raise ConfigError(f"{given[0]} is not allowed with seeds={seeds}: seeds names every run's seed; drop seed=.")
     lists = {k: _plain(cfg.get(k)) for k in PER_RUN_KEYS if isinstance(_plain(cfg.get(k)), list)}
-    drop = {"seeds", "seed", *lists}
+    drop = {"seeds", *lists}
     base = [o for o in task_overrides if _override_key(o) not in drop]
     out = []
     for i, seed in enumerate(seeds):
