@@ -263,16 +263,18 @@ class VectorizedWCSAC(nn.Module):
         return [p.detach() for p in out] if detach else out
 
     def _actor_sample(self, obs, eps):
-        r"""``tanh_normal_rsample`` of :mod:`torchrl_safe.modules.functional` with the given noise ``eps``."""
+        r"""``tanh_normal_rsample`` of :mod:`torchrl_safe.modules.functional` (the same expression) with the noise ``eps``."""
         loc, scale = self._actor_fn(self._plist(self._actor_slots), obs)
         fa = self.losses[0]._fast_actor
         low, high = fa.low.to(loc), fa.high.to(loc)
+        half = ((high - low) / 2).expand(loc.shape[-1:])
+        mid = ((high + low) / 2).expand(loc.shape[-1:])
+        log_const = half.log().sum() + _HALF_LOG_2PI * loc.shape[-1]
         u = loc + scale * eps
-        half = (high - low) / 2
-        action = torch.tanh(u) * half + (high + low) / 2
-        log_normal = -0.5 * eps.pow(2) - scale.log() - _HALF_LOG_2PI
-        log_det = 2.0 * (_LOG_2 - u - nn.functional.softplus(-2.0 * u)) + half.log()
-        return action, (log_normal - log_det).sum(-1, keepdim=True)
+        action = torch.tanh(u) * half + mid
+        log_prob = -(0.5 * eps.pow(2) + scale.log() + 2.0 * (_LOG_2 - u - nn.functional.softplus(-2.0 * u))).sum(
+            -1, keepdim=True) - log_const
+        return action, log_prob
 
     def _q(self, plist, inputs):
         """Twin critics: ``[S, E, ...]`` weights as ``S*E`` members; inputs ``[S, n, d]`` -> ``[S, E, n, 1]``."""
