@@ -344,12 +344,16 @@ class VectorizedWCSAC(nn.Module):
     # -- the losses ------------------------------------------------------------------------------
     def _batch(self, td):
         k = self._keys
-        nxt = td.get("next")
         S = self.num_runs
+        param = self.params[0]
+        if isinstance(td, tuple):  # the entries of in_keys, each [S, B, ...]
+            _check(len(td) == len(self.in_keys) and td[0].shape[0] == S,
+                   f"expected the {len(self.in_keys)} entries {self.in_keys}, each [S={S}, B, ...].")
+            return tuple((x.to(param.device, param.dtype) if x.is_floating_point() else x.to(param.device))
+                         .reshape(S, x.shape[1], -1) for x in td)
+        nxt = td.get("next")
         _check(td.batch_size[0] == S and td.batch_dims == 2,
                f"expected a batch [S={S}, B], got {tuple(td.batch_size)}.")
-
-        param = self.params[0]
 
         def col(x):  # [S, B, d] where the parameters are (a CPU replay feeding a CUDA update is moved here)
             x = x.reshape(S, td.batch_size[1], -1)
@@ -360,7 +364,8 @@ class VectorizedWCSAC(nn.Module):
                 col(nxt.get(k.terminated)), col(nxt.get(k.cost)))
 
     def forward(self, td, noise: Noise | None = None) -> dict:
-        """Per-run losses ``[S]`` (``loss_*`` of ``WCSACLoss``) and statistics, on a ``[S, B]`` batch."""
+        """Per-run losses ``[S]`` (``loss_*`` of ``WCSACLoss``) and statistics, on a ``[S, B]`` batch (a TensorDict,
+        or the tuple of the :attr:`in_keys` entries)."""
         noise = noise or _default_noise
         obs, act, next_obs, reward, term, cost = self._batch(td)
         S, n = obs.shape[:2]

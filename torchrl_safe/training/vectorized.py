@@ -32,7 +32,7 @@ from typing import Sequence
 
 import torch
 from omegaconf import OmegaConf
-from tensordict import TensorDict, TensorDictBase, is_tensor_collection
+from tensordict import is_tensor_collection
 
 from torchrl_safe.io import atomic_write_text
 from torchrl_safe.training.checkpoint import CHECKPOINT_NAME, CheckpointError, read_checkpoint, set_rng_state
@@ -270,22 +270,31 @@ class VectorizedOffPolicyTrainer:
                    and (t.replay._transform is None or len(t.replay._transform) == 0)
                    and is_tensor_collection(getattr(t.replay._storage, "_storage", None)) for t in self.trainers)
 
-    def sample(self) -> TensorDictBase:
-        """One batch from each run's replay, stacked to ``[S, B]``.
+    def sample(self):
+        """One batch from each run's replay, stacked to ``[S, B]`` (a TensorDict, or the tuple of ``group.in_keys``).
 
         Uniform buffers are read directly: the same index draw as ``replay.sample()`` (``RandomSampler``,
-        same random numbers), then only the entries the loss reads, gathered per run and stacked (the
-        generic ``sample()`` + ``torch.stack`` costs about as much as the batched update at Spy size).
+        same random numbers), then only the entries the loss reads, gathered per run from the storage tensors
+        and stacked, as the tuple :meth:`VectorizedWCSAC.forward` also takes (the generic ``sample()`` +
+        ``torch.stack`` costs about as much as the batched update at Spy size).
         """
         trainers = self.trainers
         if not self._fast:
             return torch.stack([t.replay.sample() for t in trainers])
         idx = [t.replay._storage._rand_given_ndim(t.replay._batch_size) for t in trainers]
-        stores = [t.replay._storage._storage for t in trainers]
-        out = TensorDict(batch_size=[len(trainers), idx[0].shape[0]])
-        for key in self.group.in_keys:
-            out.set(key, torch.stack([st.get(key)[i] for st, i in zip(stores, idx)]))
-        return out
+        columns = self._columns()
+        return tuple(torch.stack([col[i] for col, i in zip(cols, idx)]) for cols in columns)
+
+    def _columns(self) -> list[list[torch.Tensor]]:
+        """Per entry the group reads, each run's storage tensor (looked up again when a storage was reallocated)."""
+        stores = [t.replay._storage._storage for t in self.trainers]
+        cached = getattr(self, "_cached_columns", None)
+        if cached is not None and all(a is b for a, b in zip(cached[0], stores)) and \
+                all(st.get(self.group.in_keys[0]) is c for st, c in zip(stores, cached[1][0])):
+            return cached[1]
+        columns = [[st.get(key) for st in stores] for key in self.group.in_keys]
+        self._cached_columns = (stores, columns)
+        return columns
 
     def _update(self) -> list[dict]:
         group, trainers = self.group, self.trainers
