@@ -8,10 +8,14 @@ training; the actors are copied into the runs' modules after every update phase 
 and everything (networks, targets, weights, each run's Adam moments) before a checkpoint or an
 evaluation, so each run's ``checkpoint.pt`` is the checkpoint of a single run.
 
-The runs' batches are collected one run after the other (each run has its own env built with its own
-seed), not as one ``[S, B]`` env. The process has one torch generator: the runs' random draws come from
-one stream (every run's checkpoint saves it), so a run is distributed as the single run with its seed
-but is not the same numbers.
+With ``make_batched_env`` (what ``recipes/wcsac.py seeds=[...]`` uses) the runs collect in one env of batch
+``[S * B]`` (run ``s`` on rows ``s*B ..``), seeded with the first run's seed, through
+:class:`~torchrl_safe.objectives.vectorized.GroupSampler`; without it each run collects in its own env built
+with its own seed, one run after the other. The process has one torch generator: the runs' random draws come
+from one stream (every run's checkpoint saves it), so a run is distributed as the single run with its seed
+but is not the same numbers (a one-run group is the single run, tested). The non-finite guard checks each
+run's summed loss after the batched step (a single run checks before it): a non-finite run stops the group
+with the run's own message, its last good checkpoint intact.
 
 Resume: every run continues from its own checkpoint; all of them must be at the same frame count
 (they are written at the same batch boundary, one after the other; before overwriting, the previous
