@@ -219,27 +219,54 @@ class OffPolicyTrainer:
         return {k: (v / n).item() for k, v in totals.items()}
 
     def train(self, resume: bool = False) -> "OffPolicyTrainer":
-        s = self.schedule
+        collector = self.open(resume)
+        if collector is None:
+            return self
+        try:
+            for batch in collector:
+                self.collect(batch)
+                window = self._update() if self.update_due() else None
+                self.after_update(window)
+            self.save_checkpoint()  # while the collector is alive: its state is part of the checkpoint
+        finally:
+            self.close()
+        return self
+
+    # -- the loop's steps (also driven by a VectorizedOffPolicyTrainer for S runs at once) --------
+    def open(self, resume: bool = False):
+        """Load the checkpoint (``resume``), build the env and the collector; ``None`` if nothing is left to do."""
         if resume:
             self.load_checkpoint()
             self.good_checkpoint = self.checkpointer.path
+        return self.start_collector()
+
+    def start_collector(self, make_env: Callable | None = None, policy: Callable | None = None, runs: int = 1):
+        """Build the env and the collector for the frames still missing (``None`` if none are).
+
+        ``make_env``, ``policy`` and ``runs`` build the collector of ``runs`` runs in one batched env instead
+        (a :class:`~torchrl_safe.training.vectorized.VectorizedOffPolicyTrainer`): its frame counts are
+        ``runs`` times this run's.
+        """
+        s = self.schedule
+        make_env = make_env or self.make_env
+        policy = policy or self.policy
         remaining = s.total_frames - self.frames
         if remaining <= 0:
-            return self
-        saved = self._resume_state if resume else None
+            return None
+        saved = self._resume_state
         exact = saved is not None and saved.get("env") is not None and saved.get("collector") is not None
         if saved is not None and not exact:
             warnings.warn(
                 f"{self.run_dir}: the checkpoint holds no env/collector state (the env cannot be saved), so the "
                 f"resumed run uses a freshly seeded env (seed {self.seed} + 7919 * {self.resumes}) and will differ "
                 "from an uninterrupted run.", stacklevel=2)
-        env = self.make_env(self.seed if saved is None or exact else self.seed + 7919 * self.resumes)
+        env = make_env(self.seed if saved is None or exact else self.seed + 7919 * self.resumes)
         if not supports_state(env):
             warnings.warn(f"{type(env).__name__} cannot save its state: a resumed run will not be exact.",
                           stacklevel=2)
         if exact:  # the same collector as the interrupted run, continued from its last batch boundary
-            collector = Collector(env, self.policy, frames_per_batch=s.frames_per_batch, total_frames=s.total_frames,
-                                  init_random_frames=s.init_random_frames)
+            collector = Collector(env, policy, frames_per_batch=runs * s.frames_per_batch,
+                                  total_frames=runs * s.total_frames, init_random_frames=runs * s.init_random_frames)
             try:
                 set_env_state(env, saved["env"])
                 self._restore_collector(collector, saved["collector"])
@@ -252,46 +279,67 @@ class OffPolicyTrainer:
         else:
             collector = Collector(
                 env,
-                self.policy,
-                frames_per_batch=s.frames_per_batch,
-                total_frames=remaining,
-                init_random_frames=max(0, s.init_random_frames - self.frames),
+                policy,
+                frames_per_batch=runs * s.frames_per_batch,
+                total_frames=runs * remaining,
+                init_random_frames=runs * max(0, s.init_random_frames - self.frames),
             )
         self._env, self._collector = env, collector
         self._resume_state = None
-        bar = tqdm(total=s.total_frames, initial=self.frames, disable=not self.progress, dynamic_ncols=True,
-                   desc="train")
-        last_log = self.frames // s.log_every
-        last_eval = self.frames // s.eval_every if s.eval_every else 0
-        last_ckpt = self.frames // s.checkpoint_every if s.checkpoint_every else 0
-        window: dict[str, float] = {}
-        try:
-            for batch in collector:
-                n = batch.numel()
-                self.frames += n
-                bar.update(n)
-                self.replay.extend(batch.reshape(-1))
-                self._record_episodes(batch)
-                if self.frames >= s.update_after and self._ready():
-                    window = self._update()
-                if self.frames // s.log_every > last_log or self.frames >= s.total_frames:
-                    last_log = self.frames // s.log_every
-                    self._log(window)
-                    bar.set_postfix(self._postfix(window), refresh=False)
-                if s.eval_every and self.evaluate is not None and self.frames // s.eval_every > last_eval:
-                    last_eval = self.frames // s.eval_every
-                    metrics = self.evaluate(self.eval_episodes)
-                    self.logger.log(self.frames, {f"eval/{k}": v for k, v in metrics.items()})
-                if s.checkpoint_every and self.frames // s.checkpoint_every > last_ckpt:
-                    last_ckpt = self.frames // s.checkpoint_every
-                    self.save_checkpoint()
-                maybe_kill_for_test(self.frames)
-            self.save_checkpoint()  # while the collector is alive: its state is part of the checkpoint
-        finally:
-            collector.shutdown()
+        self.begin()
+        return collector
+
+    def begin(self) -> None:
+        """Start the progress bar and the log/eval/checkpoint counters (the collector is built)."""
+        s = self.schedule
+        self._bar = tqdm(total=s.total_frames, initial=self.frames, disable=not self.progress, dynamic_ncols=True,
+                         desc="train")
+        self._last_log = self.frames // s.log_every
+        self._last_eval = self.frames // s.eval_every if s.eval_every else 0
+        self._last_ckpt = self.frames // s.checkpoint_every if s.checkpoint_every else 0
+        self._window: dict[str, float] = {}
+
+    def collect(self, batch: TensorDictBase) -> None:
+        """Count, store and record one collected batch."""
+        n = batch.numel()
+        self.frames += n
+        self._bar.update(n)
+        self.replay.extend(batch.reshape(-1))
+        self._record_episodes(batch)
+
+    def update_due(self) -> bool:
+        return self.frames >= self.schedule.update_after and self._ready()
+
+    def checkpoint_due(self) -> bool:
+        """Whether :meth:`after_update` will write a checkpoint at the current frame count."""
+        s = self.schedule
+        return bool(s.checkpoint_every) and self.frames // s.checkpoint_every > self._last_ckpt
+
+    def after_update(self, window: dict | None) -> None:
+        """Log, evaluate and checkpoint when due (``window``: the update phase's mean losses, or None)."""
+        s = self.schedule
+        if window is not None:
+            self._window = window
+        if self.frames // s.log_every > self._last_log or self.frames >= s.total_frames:
+            self._last_log = self.frames // s.log_every
+            self._log(self._window)
+            self._bar.set_postfix(self._postfix(self._window), refresh=False)
+        if s.eval_every and self.evaluate is not None and self.frames // s.eval_every > self._last_eval:
+            self._last_eval = self.frames // s.eval_every
+            metrics = self.evaluate(self.eval_episodes)
+            self.logger.log(self.frames, {f"eval/{k}": v for k, v in metrics.items()})
+        if self.checkpoint_due():
+            self._last_ckpt = self.frames // s.checkpoint_every
+            self.save_checkpoint()
+        maybe_kill_for_test(self.frames)
+
+    def close(self) -> None:
+        if self._collector is not None:
+            self._collector.shutdown()
+        bar = getattr(self, "_bar", None)
+        if bar is not None:
             bar.close()
         self._env = self._collector = None
-        return self
 
     def _episode_stats(self) -> dict:
         mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
