@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -80,8 +81,14 @@ def test_two_runs_killed_resumed_and_aggregated(tmp_path):
 
     # Killed right after run 0 wrote its 200-frame checkpoint and before run 1 did: the resume continues
     # both from 100 frames (run 0's previous checkpoint) and finishes as the uninterrupted runs did.
+    # A previous checkpoint left by an earlier launch in the same directory (here: the uninterrupted run's)
+    # is not this launch's: a fresh start removes it, so a resume can never continue from it.
     cut = tmp_path / "cut"
+    stale = cut / runs[1].relative_to(whole) / "checkpoint.prev.pt"
+    stale.parent.mkdir(parents=True)
+    shutil.copy(runs[1] / "checkpoint.prev.pt", stale)
     _run(args + [f"hydra.run.dir={cut}"], env={"TORCHRL_SAFE_TEST_SIGKILL_AT_FRAMES": "200"}, expect=-9)
+    assert not stale.exists()
     cut_runs = _run_dirs(cut)
     assert torch.load(cut_runs[0] / "checkpoint.pt", weights_only=True)["frames"] == 200
     assert torch.load(cut_runs[1] / "checkpoint.pt", weights_only=True)["frames"] == 100

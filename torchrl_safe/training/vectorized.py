@@ -211,6 +211,9 @@ class VectorizedOffPolicyTrainer:
                 t.good_checkpoint = t.checkpointer.path
             rng = trainers[-1]._resume_state["rng"]
             self.group.load_runs(self.optimizers)
+        else:  # a fresh start: a previous checkpoint left by an earlier launch here is not this run's
+            for t in trainers:
+                (Path(t.run_dir) / PREVIOUS_NAME).unlink(missing_ok=True)
         collectors = []
         try:
             if self.make_batched_env is not None:
