@@ -1,0 +1,118 @@
+"""benchmarks/paper_tables.py: Table 3.1 end to end at the tiny test scale, resuming, and its settings."""
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import paper_tables as pt  # noqa: E402
+from torchrl_safe.training import ConfigError  # noqa: E402
+
+
+def _cfg(**changes):
+    cfg = OmegaConf.load(pt.CONFIG_DIR / "paper_tables.yaml")
+    cfg.pop("defaults")
+    cfg.pop("hydra")
+    for k, v in changes.items():
+        OmegaConf.update(cfg, k, v, force_add=True)
+    return cfg
+
+
+def _table_rows(md: str, heading: str) -> dict:
+    """``{row label: [cells]}`` of the markdown table under ``heading``."""
+    part = md.split(heading, 1)[1].split("\n## ", 1)[0]
+    rows = [ln for ln in part.splitlines() if ln.startswith("| ") and not ln.startswith("| row")]
+    return {r.split("|")[1].strip(): [c.strip() for c in r.split("|")[2:-1]] for r in rows}
+
+
+def test_table_3_1_end_to_end_and_resume(tmp_path):
+    sweep, report = tmp_path / "sweep", tmp_path / "report"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "table=3.1", "scale=test", "n_jobs=2",
+           f"sweep_dir={sweep}", f"report_dir={report}"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    md = (report / "table_3_1.md").read_text()
+    assert "COMPLETE: 7 of 7 runs finished" in md
+    main = _table_rows(md, "## Mean ± std over seeds")
+    assert list(main) == [r.label for r in pt.TABLE_3_1.rows]  # every row of the text, in its order
+    for label, cells in main.items():
+        assert cells[0] == "1" and len(cells) == 6  # n, then EC, C0.9, C0.5, C0.1, ER
+        for cell in cells[1:]:
+            assert re.fullmatch(r"\**-?\d+\.\d\d ± \d+\.\d\d / -?\d+\.\d\d\**", cell), (label, cell)
+    # the text's numbers, cell by cell (dissertation.md line 660 and 655)
+    assert main["Random Policy"][5].endswith("/ -20.10") and main["SAC-Lag"][4].endswith("/ 141.80")
+    assert main["SAC-Lag"][1].startswith("**")  # the row's constraint (EC) is bold, as in the text
+    # our numbers are the runs' eval.json values
+    ev = json.loads((sweep / "sac" / "seed0" / "eval.json").read_text())
+    assert main["SAC"][1].startswith(f"{ev['expected_cost']:.2f} ± 0.00")
+    assert main["SAC"][5].startswith(f"{ev['expected_return']:.2f} ± 0.00")
+    pooled = _table_rows(md, "## Pooled over the seeds")
+    assert set(pooled) == set(main) and all(c[0] == "4" for c in pooled.values())  # 4 test episodes each
+    assert (report / "table_3_1_costs.png").stat().st_size > 1000
+    timing = json.loads((sweep / "cpo" / "seed0" / "timing.json").read_text())
+    assert timing[0]["finished"] and timing[0]["cpu_s"] > 0 and timing[0]["frames"] == 200
+
+    # Re-running continues the sweep: finished runs are skipped, an interrupted one resumes from its checkpoint.
+    sac_lag = sweep / "sac_lag" / "seed0"
+    (sac_lag / "eval.json").unlink()
+    mtime = (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns
+    run = subprocess.run(cmd + ["rows=[sac,sac_lag]"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert "[sac seed 0] finished before (eval.json): skipped" in run.stdout
+    assert "[sac_lag seed 0] resuming" in run.stdout and "resume=true" in run.stdout
+    assert (sac_lag / "eval.json").exists()
+    assert (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns == mtime
+    assert [a["resumed"] for a in json.loads((sac_lag / "timing.json").read_text())] == [False, True]
+
+
+def test_run_commands_follow_the_table_and_scale():
+    cfg = _cfg(table="3.1", scale="reduced")
+    table, env = pt.validate_config(cfg)
+    rows = {r.name: r for r in pt.selected_rows(cfg, table)}
+    assert list(rows) == ["sac", "sac_lag", "wcsac_gs_0.9", "wcsac_gs_0.5", "wcsac_gs_0.1", "cpo", "random"]
+    cmd = pt.recipe_command(cfg, table, env, rows["wcsac_gs_0.1"], 2, Path("/x"))
+    assert cmd[0].endswith("recipes/wcsac.py")
+    assert {"env=static_table31", "critic=gaussian", "alpha=0.1", "cost_limit=15.0", "seed=2",
+            f"total_frames={cfg.scales.reduced.frames}", "eval_episodes=100", "hydra.run.dir=/x"} <= set(cmd)
+    paper = _cfg(table=4.1, env="pointgoal", scale="paper")
+    table, env = pt.validate_config(paper)
+    assert pt.n_seeds(paper, table) == 10 and pt.budget(paper, table, env)["frames"] == 150 * 30000
+    cpo = next(r for r in table.rows if r.name == "cpo")
+    cmd = pt.recipe_command(paper, table, env, cpo, 0, Path("/y"))
+    assert {"env=pointgoal", "algo=cpo", "cost_limit=25.0", "epochs=150", "steps_per_epoch=30000"} <= set(cmd)
+    static = _cfg(table=4.1, env="static", scale="paper")
+    assert pt.budget(static, *pt.validate_config(static))["frames"] == 50 * 30000
+    ml = pt.multirun_command(_cfg(table=4.1, env="carbutton", scale="smoke", launcher="submitit_slurm",
+                                  launcher_overrides=["hydra.launcher.partition=cpu"]), table, "carbutton", Path("/s"))
+    assert "hydra/launcher=submitit_slurm" in ml and "hydra.launcher.partition=cpu" in ml
+    assert ml.index("seed=0,1") < ml.index("row=cpo,ppo_lag,sac,gs_1.0,iqn_1.0,gs_0.5,iqn_0.5")
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"table": "3.2"}, "table"),
+    ({"table": 4.1}, "env=null"),
+    ({"table": 4.1, "env": "dynamic"}, "env='dynamic'"),
+    ({"scale": "huge"}, "scale"),
+    ({"rows": ["sac", "sac_lagg"]}, "rows"),
+    ({"n_jobs": 0}, "n_jobs"),
+    ({"launcher_overrides": ["partition"]}, "launcher_overrides"),
+    ({"scales.reduced.frames": -5, "scale": "reduced"}, "scales.reduced.frames"),
+])
+def test_bad_settings_are_refused(changes, match):
+    with pytest.raises(ConfigError, match=re.escape(match)):
+        pt.validate_config(_cfg(**changes))
+
+
+def test_unknown_keys_are_refused():
+    pt.validate_known_keys(_cfg())
+    with pytest.raises(ConfigError, match="scal is not allowed"):
+        pt.validate_known_keys(OmegaConf.merge(_cfg(), {"scal": "reduced"}))
+    with pytest.raises(ConfigError, match="scales.reduced.frame is not allowed"):
+        pt.validate_known_keys(OmegaConf.merge(_cfg(), {"scales": {"reduced": {"frame": 3}}}))
