@@ -125,3 +125,33 @@ def test_normalize_advantages_leaves_cost_scale():
     normalize_advantages(td)
     assert torch.allclose(td["advantage"].squeeze(-1), torch.tensor([-1.0, 1.0]), atol=1e-6)
     assert torch.allclose(td["cost_advantage"].squeeze(-1), torch.tensor([-2.0, 2.0]))
+
+
+def test_kl_is_measured_against_the_behaviour_policy_after_several_steps():
+    # torchrl's ClipPPOLoss._log_weight runs the actor on the batch it is given, which wrote the
+    # current loc/scale over the behaviour policy's: the KL (and PPOLagUpdater's early stop on it)
+    # then compared the policy with itself and read ~0 however far it had moved.
+    from torchrl_safe.objectives.ppo_lag import gaussian_kl
+    from torchrl_safe.training.on_policy import PPOLagUpdater
+
+    actor, critic, cost_critic = _nets(m=1)
+    loss = PPOLagLoss(actor, critic, cost_critic, cost_limit=5.0)
+    td = _rollout(actor)
+    loc0, scale0 = td["loc"].clone(), td["scale"].clone()
+    loss.compute_advantages(td)
+    updater = PPOLagUpdater(loss, pi_lr=0.05, train_pi_iters=20, train_v_iters=1, target_kl=1e6)
+    info = updater.update(td, torch.tensor([9.0]), torch.tensor([6.0]))
+    assert torch.equal(td["loc"], loc0) and torch.equal(td["scale"], scale0)  # the batch keeps the old policy
+    with torch.no_grad():
+        new = actor(td.select("observation").clone())
+    true_kl = float(gaussian_kl(loc0, scale0, new["loc"], new["scale"]).mean())
+    assert true_kl > 1e-3
+    assert info["kl"] == pytest.approx(true_kl, rel=1e-4)
+    # and the early stop uses it: with target_kl far below that KL, the epoch stops early
+    actor, critic, cost_critic = _nets(m=1)
+    loss = PPOLagLoss(actor, critic, cost_critic, cost_limit=5.0)
+    td = _rollout(actor)
+    loss.compute_advantages(td)
+    info = PPOLagUpdater(loss, pi_lr=0.05, train_pi_iters=20, train_v_iters=1, target_kl=true_kl / 20).update(
+        td, torch.tensor([9.0]), torch.tensor([6.0]))
+    assert info["stop_iter"] < 20

@@ -230,7 +230,10 @@ class PPOLagLoss(ClipPPOLoss):
         cadv = td.get(self._cost_keys["cost_advantage"])
         nu = self.penalty.detach()
         total = nu.sum()
-        log_weight, dist, kl_approx, _ = self._log_weight(td, adv_shape=adv.shape[:-1])
+        # A shallow copy: ClipPPOLoss._log_weight runs the actor on the tensordict it gets, which would
+        # write the current loc/scale over the behaviour policy's and make the KL below compare the
+        # policy with itself (and the updater's early stop on it never fire).
+        log_weight, dist, kl_approx, _ = self._log_weight(td.clone(False), adv_shape=adv.shape[:-1])
         ratio = log_weight.exp()
         low, high = self._clip_bounds
         if self.penalty_form == "advantage":
