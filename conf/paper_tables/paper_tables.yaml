@@ -49,9 +49,9 @@ scales:
     onpolicy_num_envs: 1
     eval_episodes: 100
     overrides: {wcsac: [], iqn: [], onpolicy: [], all: []}
-  smoke:                     # every row for a few thousand frames: minutes
+  smoke:                     # every row for a few thousand frames: minutes (~8 CPU-min for Table 3.1)
     seeds: 2
-    frames: 1500
+    frames: 1000
     epochs: 2
     steps_per_epoch: 2000
     onpolicy_num_envs: 1
