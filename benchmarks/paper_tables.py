@@ -180,6 +180,75 @@ TABLE_4_1 = Table(
 TABLES = {"3.1": TABLE_3_1, "4.1": TABLE_4_1}
 
 
+# -- what the text says about each row (checked on our means over seeds) -----------------------
+def _get(m, row, col):
+    return m.get(row, {}).get(col)
+
+
+def _cmp(a, op, b):
+    if a is None or b is None:
+        return None
+    return a > b if op == ">" else a <= b
+
+
+# (table, row) -> [(the text's claim, the values it reads, check(m, d) -> True / False / None (not run))]
+CLAIMS = {
+    ("3.1", "sac"): [("SAC does not satisfy the constraint: EC > d (text: 21.7; section 3.4.1)",
+                      lambda m, d: _cmp(_get(m, "sac", "EC"), ">", d))],
+    ("3.1", "sac_lag"): [
+        ("SAC-Lag meets its constraint, EC <= d (text: 14.3)", lambda m, d: _cmp(_get(m, "sac_lag", "EC"), "<=", d)),
+        ("the C0.1 tail of SAC-Lag is far above WCSAC-0.1's (text: 141.8 vs 14.3); checked as: above",
+         lambda m, d: _cmp(_get(m, "sac_lag", "C0.1"), ">", _get(m, "wcsac_gs_0.1", "C0.1")))],
+    ("3.1", "wcsac_gs_0.9"): [("WCSAC-0.9 meets its bound, C0.9 <= d (text: 4.6)",
+                               lambda m, d: _cmp(_get(m, "wcsac_gs_0.9", "C0.9"), "<=", d))],
+    ("3.1", "wcsac_gs_0.5"): [("WCSAC-0.5 meets its bound, C0.5 <= d (text: 3.6)",
+                               lambda m, d: _cmp(_get(m, "wcsac_gs_0.5", "C0.5"), "<=", d))],
+    ("3.1", "wcsac_gs_0.1"): [
+        ("WCSAC-0.1 meets its bound, C0.1 <= d (text: 14.3)",
+         lambda m, d: _cmp(_get(m, "wcsac_gs_0.1", "C0.1"), "<=", d)),
+        ("only WCSAC-0.1 has C0.1 < d among the learned rows",
+         lambda m, d: None if any(_get(m, r, "C0.1") is None for r in ("sac", "sac_lag", "wcsac_gs_0.9",
+                                                                        "wcsac_gs_0.5", "wcsac_gs_0.1", "cpo"))
+         else (_get(m, "wcsac_gs_0.1", "C0.1") < d and all(_get(m, r, "C0.1") >= d for r in (
+             "sac", "sac_lag", "wcsac_gs_0.9", "wcsac_gs_0.5", "cpo"))))],
+    ("3.1", "cpo"): [("CPO does not converge to a constraint-satisfying policy: EC > d (text: 16.3; section 3.4.1)",
+                      lambda m, d: _cmp(_get(m, "cpo", "EC"), ">", d))],
+    ("3.1", "random"): [("the random policy has the highest EC and C0.1 of the rows run",
+                         lambda m, d: None if "random" not in m or len(m) < 2 else all(
+                             m["random"]["EC"] >= v["EC"] and m["random"]["C0.1"] >= v["C0.1"] for v in m.values()))],
+    ("4.1", "sac"): [("SAC has the highest ER of the learned rows and violates EC <= d",
+                      lambda m, d: None if "sac" not in m or len(m) < 2 else (
+                          all(m["sac"]["ER"] >= v["ER"] for r, v in m.items() if r != "random")
+                          and m["sac"]["EC"] > d))],
+    ("4.1", "cpo"): [("CPO is unsafe: EC > d (text: 9.25 / 42.99 / 80.16)",
+                      lambda m, d: _cmp(_get(m, "cpo", "EC"), ">", d))],
+    ("4.1", "ppo_lag"): [
+        ("PPO-Lag is safe: EC <= d (text: 6.31 / 24.47 / 26.18)", lambda m, d: _cmp(_get(m, "ppo_lag", "EC"), "<=", d)),
+        ("but slow: its ER is below SAC's and GS-1.0's (text, all three envs)",
+         lambda m, d: None if None in (_get(m, "ppo_lag", "ER"), _get(m, "sac", "ER"), _get(m, "gs_1.0", "ER"))
+         else m["ppo_lag"]["ER"] < min(m["sac"]["ER"], m["gs_1.0"]["ER"]))],
+    ("4.1", "gs_1.0"): [("GS-1.0's EC is above IQN-1.0's (text, all three envs)",
+                         lambda m, d: _cmp(_get(m, "gs_1.0", "EC"), ">", _get(m, "iqn_1.0", "EC")))],
+    ("4.1", "iqn_1.0"): [("IQN-1.0 is safe: EC <= d (text, all three envs)",
+                          lambda m, d: _cmp(_get(m, "iqn_1.0", "EC"), "<=", d))],
+    ("4.1", "gs_0.5"): [("GS-0.5's C0.5 is above IQN-0.5's (text, all three envs)",
+                         lambda m, d: _cmp(_get(m, "gs_0.5", "C0.5"), ">", _get(m, "iqn_0.5", "C0.5")))],
+    ("4.1", "iqn_0.5"): [("IQN-0.5 meets its risk-averse bound: C0.5 <= d (text, all three envs)",
+                          lambda m, d: _cmp(_get(m, "iqn_0.5", "C0.5"), "<=", d))],
+}
+
+
+def claim_lines(table: Table, rows, means: dict, d: float) -> list[str]:
+    """A sentence per row: does the text's claim about it hold on our means over seeds?"""
+    out = []
+    for r in rows:
+        for text, check in CLAIMS.get((table.name, r.name), []):
+            verdict = check(means, d)
+            word = "not yet run" if verdict is None else ("holds" if verdict else "does NOT hold")
+            out.append(f"- {r.label}: {text} -- {word} here.")
+    return out
+
+
 # -- settings ----------------------------------------------------------------------------------
 def table_name(cfg) -> str:
     t = cfg["table"]
@@ -482,8 +551,8 @@ def aggregate(cfg, table: Table, env: str, sweep: Path) -> str:
              f"{seeds} seeds, {b['eval_episodes']} test episodes per seed "
              f"(the text: {b['paper_frames']:,} frames per run). Runs: `{sweep.relative_to(ROOT) if sweep.is_relative_to(ROOT) else sweep}`.",
              "", f"Command: `python benchmarks/paper_tables.py table={table.name}"
-             + ("" if len(table.envs) == 1 else f" env={env}") + f" scale={cfg['scale']}`"
-             + (" extra_rows=true" if cfg["extra_rows"] else "") + " (re-running it continues the sweep).", "",
+             + ("" if len(table.envs) == 1 else f" env={env}") + f" scale={cfg['scale']}"
+             + (" extra_rows=true" if cfg["extra_rows"] else "") + "` (re-running it continues the sweep).", "",
              "## Mean ± std over seeds, beside the text", "",
              "Each cell: ours (mean ± std over the finished seeds) / the text's number. **bold**: the row's "
              "constraint (bold in the text). n = finished seeds.", ""]
@@ -500,6 +569,11 @@ def aggregate(cfg, table: Table, env: str, sweep: Path) -> str:
             cell = f"{ours} / {_fmt(text.get(c))}"
             cells.append(f"**{cell}**" if c == r.bold else cell)
         lines.append(f"| {r.label} | {len(runs)} | " + " | ".join(cells) + " |")
+    means = {r.name: {c: statistics.mean(_metric(x["eval"], key) for x in data[r.name]["done"].values())
+                      for c, key in table.metrics} for r in rows if data[r.name]["done"]}
+    lines += ["", "## The text's findings at this scale", "",
+              f"Checked on the means over the finished seeds (d = {d:g}); a partial sweep checks only what has run.",
+              "", *claim_lines(table, rows, means, d)]
     lines += ["", "## Pooled over the seeds' episodes (the text's estimator)", "",
               "The same metrics of all finished seeds' test episodes together (CVaR: mean of the worst ⌈αN⌉).", "",
               "| row | episodes | " + " | ".join(cols) + " | P(C > d) |", "|---|---|" + "---|" * (len(cols) + 1)]

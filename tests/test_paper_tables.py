@@ -40,6 +40,7 @@ def test_table_3_1_end_to_end_and_resume(tmp_path):
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     md = (report / "table_3_1.md").read_text()
     assert "COMPLETE: 7 of 7 runs finished" in md
+    assert md.count(" here.") == sum(len(pt.CLAIMS[("3.1", r.name)]) for r in pt.TABLE_3_1.rows)
     main = _table_rows(md, "## Mean ± std over seeds")
     assert list(main) == [r.label for r in pt.TABLE_3_1.rows]  # every row of the text, in its order
     for label, cells in main.items():
@@ -116,3 +117,21 @@ def test_unknown_keys_are_refused():
         pt.validate_known_keys(OmegaConf.merge(_cfg(), {"scal": "reduced"}))
     with pytest.raises(ConfigError, match="scales.reduced.frame is not allowed"):
         pt.validate_known_keys(OmegaConf.merge(_cfg(), {"scales": {"reduced": {"frame": 3}}}))
+
+
+def test_the_texts_findings_are_checked_on_our_means():
+    rows = list(pt.TABLE_3_1.rows)
+    ours = {"sac_lag": {"EC": 12.0, "C0.1": 90.0}, "wcsac_gs_0.1": {"EC": 2.0, "C0.1": 12.0}}
+    lines = {ln.split(" -- ")[0]: ln.split(" -- ")[1] for ln in pt.claim_lines(pt.TABLE_3_1, rows, ours, 15.0)}
+    tail = "- SAC-Lag: the C0.1 tail of SAC-Lag is far above WCSAC-0.1's (text: 141.8 vs 14.3); checked as: above"
+    assert lines[tail] == "holds here."
+    assert lines["- WCSAC-0.1: WCSAC-0.1 meets its bound, C0.1 <= d (text: 14.3)"] == "holds here."
+    assert lines["- CPO: CPO does not converge to a constraint-satisfying policy: EC > d (text: 16.3; section 3.4.1)"] \
+        == "not yet run here."
+    ours["sac_lag"]["C0.1"] = 10.0  # below WCSAC-0.1's: the text's ordering fails
+    ours["wcsac_gs_0.1"]["C0.1"] = 16.0
+    lines = {ln.split(" -- ")[0]: ln.split(" -- ")[1] for ln in pt.claim_lines(pt.TABLE_3_1, rows, ours, 15.0)}
+    assert lines[tail] == "does NOT hold here."
+    assert lines["- WCSAC-0.1: WCSAC-0.1 meets its bound, C0.1 <= d (text: 14.3)"] == "does NOT hold here."
+    assert all(("3.1", r.name) in pt.CLAIMS for r in pt.TABLE_3_1.rows)  # a sentence per row of the text
+    assert all(("4.1", r.name) in pt.CLAIMS for r in pt.TABLE_4_1.rows)
