@@ -467,6 +467,8 @@ def multirun_command(cfg, table: Table, env: str, sweep: Path) -> list[str]:
     cmd += list(cfg["launcher_overrides"] or [])
     # scale settings changed on the command line travel with the jobs
     for key, value in _flat(OmegaConf.to_container(cfg["scales"][cfg["scale"]], resolve=True), "").items():
+        if key == "note":
+            continue
         cmd.append(f"scales.{cfg['scale']}.{key}={_yaml_value(value)}")
     return cmd
 
@@ -550,6 +552,7 @@ def aggregate(cfg, table: Table, env: str, sweep: Path) -> str:
              f"rows {b['epochs']} epochs x {b['steps_per_epoch']:,} steps ({b['onpolicy_num_envs']} env), "
              f"{seeds} seeds, {b['eval_episodes']} test episodes per seed "
              f"(the text: {b['paper_frames']:,} frames per run). Runs: `{sweep.relative_to(ROOT) if sweep.is_relative_to(ROOT) else sweep}`.",
+             "", f"Budget: {cfg['scales'][cfg['scale']].get('note') or ''}",
              "", f"Command: `python benchmarks/paper_tables.py table={table.name}"
              + ("" if len(table.envs) == 1 else f" env={env}") + f" scale={cfg['scale']}"
              + (" extra_rows=true" if cfg["extra_rows"] else "") + "` (re-running it continues the sweep).", "",

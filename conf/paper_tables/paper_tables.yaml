@@ -34,6 +34,7 @@ seed: 0
 # them, the onpolicy.py runs and all runs.
 scales:
   paper:
+    note: The text's budget.
     seeds: null              # Table 3.1: 3; Table 4.1: 10
     frames: null             # Table 3.1: 100 x 30 000; 4.1: 50 x 30 000 (StaticEnv), 150 x 30 000
     epochs: null
@@ -42,6 +43,12 @@ scales:
     eval_episodes: 100
     overrides: {wcsac: [], iqn: [], onpolicy: [], all: []}
   reduced:                   # ~3 h on 2 cores (n_jobs=2) for Table 3.1; measured, benchmarks/results/table_3_1.md
+    note: >-
+      Chosen from frames per CPU-second measured first on this machine (StaticEnv, one thread, default schedule:
+      SAC 41, WCSAC-GS 33, WCSAC-IQN 31, PPO-Lag 194, CPO 199, start-up and a 10-episode evaluation included):
+      Table 3.1's 15 off-policy runs x 40 000 frames (~5 CPU-h) + 3 CPO runs x 300 000 frames (~1.3 CPU-h) +
+      the evaluations, about 6 CPU-hours, i.e. about 3 h with n_jobs=2 on 2 free cores. That is 1.3 % of the
+      text's 3 000 000 frames for the off-policy rows and 10 % for CPO.
     seeds: 3
     frames: 40000
     epochs: 20
@@ -50,6 +57,7 @@ scales:
     eval_episodes: 100
     overrides: {wcsac: [], iqn: [], onpolicy: [], all: []}
   smoke:                     # every row for a few thousand frames: minutes (~8 CPU-min for Table 3.1)
+    note: A check that every row runs end to end; the numbers mean nothing at this budget.
     seeds: 2
     frames: 1000
     epochs: 2
@@ -58,6 +66,7 @@ scales:
     eval_episodes: 10
     overrides: {wcsac: [], iqn: [], onpolicy: [], all: []}
   test:                      # tests/test_paper_tables.py: tiny networks and 50-step episodes
+    note: The CI check (tiny networks, 50-step episodes); the numbers mean nothing.
     seeds: 1
     frames: 150
     epochs: 1
