@@ -244,7 +244,7 @@ def claim_lines(table: Table, rows, means: dict, d: float) -> list[str]:
     for r in rows:
         for text, check in CLAIMS.get((table.name, r.name), []):
             verdict = check(means, d)
-            word = "not yet run" if verdict is None else ("holds" if verdict else "does NOT hold")
+            word = "not run yet" if verdict is None else ("holds" if verdict else "does NOT hold")
             out.append(f"- {r.label}: {text} -- {word} here.")
     return out
 
@@ -506,7 +506,7 @@ def _runs(sweep: Path, row: Row, seeds: int) -> dict:
         elif (run_dir / "failed.txt").exists():
             status[k] = "failed"
         elif (run_dir / "checkpoint.pt").exists():
-            status[k] = "interrupted"
+            status[k] = "running or interrupted (checkpoint, no eval.json)"
         else:
             status[k] = "not run"
     return {"done": done, "status": status}

@@ -127,7 +127,7 @@ def test_the_texts_findings_are_checked_on_our_means():
     assert lines[tail] == "holds here."
     assert lines["- WCSAC-0.1: WCSAC-0.1 meets its bound, C0.1 <= d (text: 14.3)"] == "holds here."
     assert lines["- CPO: CPO does not converge to a constraint-satisfying policy: EC > d (text: 16.3; section 3.4.1)"] \
-        == "not yet run here."
+        == "not run yet here."
     ours["sac_lag"]["C0.1"] = 10.0  # below WCSAC-0.1's: the text's ordering fails
     ours["wcsac_gs_0.1"]["C0.1"] = 16.0
     lines = {ln.split(" -- ")[0]: ln.split(" -- ")[1] for ln in pt.claim_lines(pt.TABLE_3_1, rows, ours, 15.0)}
