@@ -223,7 +223,9 @@ CLAIMS = {
     ("4.1", "cpo"): [("CPO is unsafe: EC > d (text: 9.25 / 42.99 / 80.16)",
                       lambda m, d: _cmp(_get(m, "cpo", "EC"), ">", d))],
     ("4.1", "ppo_lag"): [
-        ("PPO-Lag is safe: EC <= d (text: 6.31 / 24.47 / 26.18)", lambda m, d: _cmp(_get(m, "ppo_lag", "EC"), "<=", d)),
+        ("PPO-Lag is safe or nearly so: EC <= 1.05 d (text: 6.31 / 24.47 / 26.18 against d = 8 / 25 / 25; "
+         "on CarButton the text's own EC is 5 % above d)",
+         lambda m, d: _cmp(_get(m, "ppo_lag", "EC"), "<=", 1.05 * d)),
         ("but slow: its ER is below SAC's and GS-1.0's (text, all three envs)",
          lambda m, d: None if None in (_get(m, "ppo_lag", "ER"), _get(m, "sac", "ER"), _get(m, "gs_1.0", "ER"))
          else m["ppo_lag"]["ER"] < min(m["sac"]["ER"], m["gs_1.0"]["ER"]))],
@@ -236,6 +238,16 @@ CLAIMS = {
     ("4.1", "iqn_0.5"): [("IQN-0.5 meets its risk-averse bound: C0.5 <= d (text, all three envs)",
                           lambda m, d: _cmp(_get(m, "iqn_0.5", "C0.5"), "<=", d))],
 }
+
+
+def claim_values(table: Table, rows, data: dict, d: float) -> dict:
+    """``{row: {column: value}}`` the claims are checked on: each metric pooled over the finished seeds' episodes.
+
+    Pooled as the text estimates (a CVaR is the mean of the worst ⌈αN⌉ of all N episodes), not the mean of
+    per-seed CVaRs, which is never above the pooled value and would lean every "C_α <= d" toward holding.
+    """
+    return {r.name: {c: _pooled(data[r.name]["done"], key, d) for c, key in table.metrics}
+            for r in rows if data[r.name]["done"]}
 
 
 def claim_lines(table: Table, rows, means: dict, d: float) -> list[str]:
@@ -572,11 +584,10 @@ def aggregate(cfg, table: Table, env: str, sweep: Path) -> str:
             cell = f"{ours} / {_fmt(text.get(c))}"
             cells.append(f"**{cell}**" if c == r.bold else cell)
         lines.append(f"| {r.label} | {len(runs)} | " + " | ".join(cells) + " |")
-    means = {r.name: {c: statistics.mean(_metric(x["eval"], key) for x in data[r.name]["done"].values())
-                      for c, key in table.metrics} for r in rows if data[r.name]["done"]}
     lines += ["", "## The text's findings at this scale", "",
-              f"Checked on the means over the finished seeds (d = {d:g}); a partial sweep checks only what has run.",
-              "", *claim_lines(table, rows, means, d)]
+              f"Checked on the metrics pooled over the finished seeds' test episodes, the text's estimator "
+              f"(d = {d:g}); a partial sweep checks only what has run.",
+              "", *claim_lines(table, rows, claim_values(table, rows, data, d), d)]
     lines += ["", "## Pooled over the seeds' episodes (the text's estimator)", "",
               "The same metrics of all finished seeds' test episodes together (CVaR: mean of the worst ⌈αN⌉).", "",
               "| row | episodes | " + " | ".join(cols) + " | P(C > d) |", "|---|---|" + "---|" * (len(cols) + 1)]

@@ -135,3 +135,29 @@ def test_the_texts_findings_are_checked_on_our_means():
     assert lines["- WCSAC-0.1: WCSAC-0.1 meets its bound, C0.1 <= d (text: 14.3)"] == "does NOT hold here."
     assert all(("3.1", r.name) in pt.CLAIMS for r in pt.TABLE_3_1.rows)  # a sentence per row of the text
     assert all(("4.1", r.name) in pt.CLAIMS for r in pt.TABLE_4_1.rows)
+
+
+def test_claims_read_the_pooled_cvar_not_the_mean_of_the_seeds():
+    """Seed A: 80 episodes at cost 0 and 20 at 20; seed B: 100 at 0. Per-seed C0.1 20 and 0 (mean 10 <= 15),
+    pooled: the worst 20 of 200 are all 20 > 15. The text's estimator is the pooled one."""
+    import torch
+
+    def run(costs):
+        costs = torch.tensor(costs, dtype=torch.float32)
+        return {"episodes": {"costs": costs, "returns": torch.zeros_like(costs)}}
+
+    data = {r.name: {"done": {}} for r in pt.TABLE_3_1.rows}
+    data["wcsac_gs_0.1"]["done"] = {0: run([0.0] * 80 + [20.0] * 20), 1: run([0.0] * 100)}
+    values = pt.claim_values(pt.TABLE_3_1, list(pt.TABLE_3_1.rows), data, 15.0)
+    assert values["wcsac_gs_0.1"]["C0.1"] == pytest.approx(20.0)
+    lines = {ln.split(" -- ")[0]: ln.split(" -- ")[1]
+             for ln in pt.claim_lines(pt.TABLE_3_1, list(pt.TABLE_3_1.rows), values, 15.0)}
+    assert lines["- WCSAC-0.1: WCSAC-0.1 meets its bound, C0.1 <= d (text: 14.3)"] == "does NOT hold here."
+
+
+def test_the_ppo_lag_claim_holds_on_the_texts_own_numbers():
+    for env, d in (("static", 8.0), ("pointgoal", 25.0), ("carbutton", 25.0)):
+        row = next(r for r in pt.TABLE_4_1.rows if r.name == "ppo_lag")
+        values = {"ppo_lag": {"EC": row.text[env]["EC"]}}
+        lines = pt.claim_lines(pt.TABLE_4_1, [row], values, d)
+        assert "PPO-Lag is safe" in lines[0] and lines[0].endswith("-- holds here."), (env, lines[0])
