@@ -370,8 +370,16 @@ def recipe_command(cfg, table: Table, env: str, row: Row, seed: int, run_dir: Pa
 
 
 def default_sweep_dir(cfg, table: Table, env: str) -> Path:
+    """``benchmarks/results/runs/<tag>_<scale>`` for the reduced and paper scales, ``benchmarks/runs/..`` otherwise.
+
+    The reduced and paper sweeps take longer than one working session, so their finished runs' small files
+    (``eval.json``, ``episodes.pt``, ``progress.csv``, ``timing.json``, ``.hydra/``) are meant to be committed: a
+    new checkout then continues the sweep from them. The checkpoints, ``policy.pt`` and logs there are
+    ignored by git (``.gitignore``); an unfinished run is restarted in a checkout that lacks its checkpoint.
+    """
     tag = f"table_{table.name.replace('.', '_')}" + ("" if len(table.envs) == 1 else f"_{env}")
-    return ROOT / "benchmarks" / "runs" / f"{tag}_{cfg['scale']}"
+    where = ("results", "runs") if cfg["scale"] in ("reduced", "paper") else ("runs",)
+    return ROOT.joinpath("benchmarks", *where, f"{tag}_{cfg['scale']}")
 
 
 def report_paths(cfg, table: Table, env: str, sweep: Path) -> tuple[Path, Path]:

@@ -161,3 +161,17 @@ def test_the_ppo_lag_claim_holds_on_the_texts_own_numbers():
         values = {"ppo_lag": {"EC": row.text[env]["EC"]}}
         lines = pt.claim_lines(pt.TABLE_4_1, [row], values, d)
         assert "PPO-Lag is safe" in lines[0] and lines[0].endswith("-- holds here."), (env, lines[0])
+
+
+def test_long_sweeps_keep_their_finished_runs_in_git_and_their_checkpoints_out():
+    """reduced / paper sweeps outlast a session: their run files live under benchmarks/results (committed) with the
+    checkpoints git-ignored; the quick scales stay in the ignored benchmarks/runs."""
+    for scale in ("reduced", "paper"):
+        sweep = pt.default_sweep_dir(_cfg(scale=scale), pt.TABLE_3_1, "static_table31")
+        assert sweep.parent == ROOT / "benchmarks" / "results" / "runs", sweep
+        run = (sweep / "sac" / "seed0").relative_to(ROOT)
+        ignored = subprocess.run(["git", "check-ignore", "--no-index", *(str(run / f) for f in (
+            "checkpoint.pt", "checkpoint.prev.pt", "policy.pt", "eval.json", "episodes.pt", "progress.csv",
+            "timing.json", ".hydra/config.yaml"))], cwd=ROOT, capture_output=True, text=True).stdout.split()
+        assert sorted(Path(p).name for p in ignored) == sorted(["checkpoint.pt", "checkpoint.prev.pt", "policy.pt"])
+    assert pt.default_sweep_dir(_cfg(scale="smoke"), pt.TABLE_3_1, "static_table31").parent == ROOT / "benchmarks" / "runs"

@@ -17,7 +17,8 @@ extra_rows: false     # Table 3.1 also with rows the text does not have: WCSAC-I
 launcher: joblib      # Hydra launcher of the multirun: joblib (installed) | ray | submitit_slurm | submitit_local | basic
 n_jobs: 1             # joblib workers (runs at once); each run uses `threads` torch threads
 launcher_overrides: []  # extra launcher settings for a cluster, e.g. [hydra.launcher.partition=cpu,hydra.launcher.cpus_per_task=1]
-sweep_dir: null       # null: benchmarks/runs/table_<t>[_<env>]_<scale> (the same every time, so a rerun continues it)
+sweep_dir: null       # null: benchmarks/results/runs/table_<t>[_<env>]_<scale> for reduced / paper (finished runs'
+                      # small files committed), benchmarks/runs/... otherwise; the same every time, so a rerun continues it
 report_dir: null      # where the .md and .png go; null: benchmarks/results for reduced / paper, the sweep dir otherwise
 aggregate_only: false # true: write the table from the finished runs, launch nothing
 resume: true          # runs with a checkpoint but no eval.json continue from it (false: they start afresh)
