@@ -17,7 +17,7 @@ seeds: null          # a list, e.g. [0,1,2,3,4]: train these runs in one process
 total_frames: 30000   # environment steps of training
 eval_episodes: 1000   # episodes of the final risk-aware evaluation
 resume: false         # continue from the last checkpoint in the run directory
-device: cpu
+device: cpu           # cpu; with seeds=[...] also cuda[:i]: the batched update runs there (collection stays on the CPU)
 threads: 1            # torch intra-op threads per run (sweeps run several runs at once)
 
 hydra:

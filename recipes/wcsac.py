@@ -37,8 +37,10 @@ from torchrl_safe.training.run_settings import check_run_settings, restore_hydra
 from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
 from torchrl_safe.training.vectorized import (  # noqa: E402
     VectorizedOffPolicyTrainer,
+    capture_stream,
     common_resume_frames,
     run_configs,
+    run_stream,
     validate_seeds,
     write_run_files,
 )
@@ -119,7 +121,7 @@ def main(cfg: DictConfig) -> dict | list:
         seeds = validate_seeds(cfg)
         runs = None if seeds is None else run_configs(cfg, HydraConfig.get().overrides.task, run_dir)
         for run_cfg in [cfg] if runs is None else [r[0] for r in runs]:
-            validate_wcsac_config(run_cfg)
+            validate_wcsac_config(run_cfg, accelerator=runs is not None)
         checkpoints = [run_dir / "checkpoint.pt"] if runs is None else [d / "checkpoint.pt" for _, d, _ in runs]
         check_run_settings(cfg, "wcsac", checkpoints=checkpoints)
     except ConfigError as err:
@@ -137,16 +139,25 @@ def main(cfg: DictConfig) -> dict | list:
                 common_resume_frames([d for _, d, _ in runs])
             except FileFormatError as err:
                 raise SystemExit(f"Refused: {err}") from None
-        built = [build_run(run_cfg, d, progress=i == 0) for i, (run_cfg, d, _) in enumerate(runs)]  # run 0's bar
-        group = VectorizedWCSAC([r["loss"] for r in built], lr=cfg.algo.lr, tau=cfg.algo.tau)
+        built, streams = [], []
+        for i, (run_cfg, d, _) in enumerate(runs):
+            built.append(build_run(run_cfg, d, progress=i == 0))  # run 0's progress bar
+            streams.append(capture_stream())  # run i's random stream: the one its seed started, continued
+        # the batched update runs on `device` (batches move there; collection, checkpoints and policy.pt stay on
+        # the CPU modules of each run, which the group writes back to)
+        group = VectorizedWCSAC([r["loss"] for r in built], lr=cfg.algo.lr, tau=cfg.algo.tau).to(cfg.device)
         try:
             num_envs = len(runs) * int(cfg.env.get("num_envs", 1))
             VectorizedOffPolicyTrainer([r["trainer"] for r in built], group,  # one env [S * num_envs]
                                        make_batched_env=lambda seed: build_env(cfg.env, seed=seed, num_envs=num_envs),
-                                       ).train(resume=cfg.resume)
+                                       generators=streams).train(resume=cfg.resume)
         except FileFormatError as err:
             raise SystemExit(f"Refused: {err}") from None
-        return [finish_run(r) for r in built]
+        results = []
+        for r, g in zip(built, streams):
+            with run_stream(g):  # the final evaluation continues the run's own stream
+                results.append(finish_run(r))
+        return results
 
     # 2. Env, actor, loss (reward critics + cost critic + weights), optimizer, targets, replay.
     run = build_run(cfg, run_dir)

@@ -197,3 +197,27 @@ def test_moved_group_keeps_its_state_and_computes_the_same():
     for key in LOSS_KEYS:
         torch.testing.assert_close(b[key].float(), a[key], rtol=1e-4, atol=1e-5)
     assert moved.sample_actions(torch.zeros(2 * 3, OBS)).dtype == torch.float32  # actions come back as the env's
+
+
+def test_the_group_reads_its_replays_directly_once_they_hold_data(tmp_path):
+    """The recipes build the group while the replays are empty; the direct storage path (one index draw per run,
+    the same numbers as ``replay.sample()``) must still be taken once they are filled."""
+    from torchrl_safe.training import OffPolicyTrainer, RunLogger, Schedule, build_replay
+    from torchrl_safe.training.vectorized import VectorizedOffPolicyTrainer
+
+    losses = [_loss(s, "expected", 1.0, 1.0, 0.0) for s in range(S)]
+    group = VectorizedWCSAC(losses, lr=1e-3)
+    trainers = [OffPolicyTrainer(make_env=None, policy=None, loss=loss, optimizer=build_optimizer(loss, 1e-3),
+                                 target_updater=None, replay=build_replay(100, B), schedule=Schedule(total_frames=100),
+                                 run_dir=str(tmp_path / str(s)), seed=s, logger=RunLogger(tmp_path / str(s), "none"),
+                                 progress=False) for s, loss in enumerate(losses)]
+    vec = VectorizedOffPolicyTrainer(trainers, group)
+    for s, t in enumerate(trainers):
+        t.replay.extend(_batch(s))
+    torch.manual_seed(0)
+    fast = vec.sample()
+    assert isinstance(fast, tuple) and len(fast) == len(group.in_keys)  # the storage columns, not a TensorDict
+    torch.manual_seed(0)
+    generic = torch.stack([t.replay.sample() for t in trainers])
+    for key, column in zip(group.in_keys, fast):
+        assert torch.equal(column, generic.get(key)), key

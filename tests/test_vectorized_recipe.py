@@ -60,6 +60,44 @@ def test_one_run_group_is_the_single_run(tmp_path):
     assert eb["cvar"] == pytest.approx(ea["cvar"], rel=1e-4)
 
 
+def _same_run(single: Path, grouped: Path, rel: float = 1e-4) -> None:
+    """The two runs' progress rows and final evaluation agree to ``rel`` (the first row, before any update, exactly)."""
+    a_rows, b_rows = _rows(single / "progress.csv"), _rows(grouped / "progress.csv")
+    assert len(a_rows) == len(b_rows) > 0
+    for i, (a, b) in enumerate(zip(a_rows, b_rows)):
+        assert a.keys() == b.keys()
+        for key in a:
+            if a[key] not in ("", "nan"):
+                assert float(b[key]) == pytest.approx(float(a[key]), rel=rel if i else 1e-6, abs=1e-6), (i, key)
+    ea, eb = (json.loads((d / "eval.json").read_text()) for d in (single, grouped))
+    assert eb["expected_cost"] == pytest.approx(ea["expected_cost"], rel=rel, abs=1e-6)
+    assert eb["cvar"] == pytest.approx(ea["cvar"], rel=rel, abs=1e-6)
+
+
+@pytest.mark.parametrize("env", ["spy_bimodal", "pointgoal"])
+def test_each_run_of_a_group_is_the_run_its_seed_gives_alone(tmp_path, env):
+    """Per-run random streams: run s of seeds=[5,0] (its env rows, random first frames, collection, replay, loss
+    noise, periodic and final evaluation) continues the streams that seed s starts alone. On the Spy game the
+    reference is seed=s itself; on PointGoal the one-run group seeds=[s] (the batched products round differently
+    from a single run's, and Adam's first steps, lr * sign(g) where a gradient is rounding noise, let MuJoCo's
+    contacts grow that into differences of up to about 1e-3 within a few hundred steps, as they do for seeds=[s] vs
+    seed=s; another seed's stream differs by far more)."""
+    extra = ["env=pointgoal", "env.overrides.max_episode_steps=40", "schedule.eval_every=100",
+             "schedule.eval_episodes_during_training=2"] if env == "pointgoal" else []
+    seeds = [5, 0]
+    _run(extra + ["seeds=[5,0]", f"hydra.run.dir={tmp_path / 'group'}"])
+    runs = _run_dirs(tmp_path / "group")
+    assert sorted(runs) == sorted(seeds)
+    for seed in seeds:
+        alone = tmp_path / f"alone{seed}"
+        if env == "pointgoal":
+            _run(extra + [f"seeds=[{seed}]", f"hydra.run.dir={alone}"])
+            (alone,) = _run_dirs(alone).values()
+        else:
+            _run(extra + [f"seed={seed}", f"hydra.run.dir={alone}"])
+        _same_run(alone, runs[seed], rel=1e-2 if env == "pointgoal" else 1e-4)
+
+
 def test_two_runs_killed_resumed_and_aggregated(tmp_path):
     args = ["seeds=[0,1]", "alpha=[0.25,0.5]", "schedule.checkpoint_every=100"]
     whole = tmp_path / "whole"
@@ -154,3 +192,22 @@ def test_a_bad_per_run_value_is_refused_before_work(tmp_path):
     out = _run(["seeds=[0,1]", "alpha=[0.5,1.5]", f"hydra.run.dir={tmp_path}"], expect=1)
     assert "alpha=1.5 is not allowed" in out.stderr
     assert not list(tmp_path.glob("*/checkpoint.pt"))
+
+
+@pytest.mark.parametrize("device, message", [
+    ("tpu", "allowed: cpu, cuda, cuda:<index>"),
+    ("cuda:x", "allowed: cpu, cuda, cuda:<index>"),
+    ("cuda:99", "CUDA device"),
+])
+def test_the_group_update_device_is_checked(device, message):
+    """``device`` reaches the vectorized update only; a GPU this machine lacks is refused by name."""
+    from torchrl_safe.training.config import require_device
+
+    require_device(OmegaConf.create({"device": "cpu"}), accelerator=True)
+    with pytest.raises(ConfigError, match=message):
+        require_device(OmegaConf.create({"device": device}), accelerator=True)
+    with pytest.raises(ConfigError, match="runs on the CPU only"):
+        require_device(OmegaConf.create({"device": "cuda"}))
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="0 CUDA device"):
+            require_device(OmegaConf.create({"device": "cuda"}), accelerator=True)

@@ -186,7 +186,7 @@ class BasicNavEnv(TensorEnvState, EnvBase):
         reset = None if tensordict is None else tensordict.get("_reset", None)
         mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device) if reset is None \
             else reset.reshape(self.batch_size)
-        u = torch.rand((*self.batch_size, 2), generator=self._rng, device=self.device) * 2 - 1
+        u = self._rand((*self.batch_size, 2), mask) * 2 - 1
         start = self.start_center + self.start_half_width * u
         self._pos = torch.where(mask.unsqueeze(-1), start, self._pos)
         self._steps = torch.where(mask, torch.zeros_like(self._steps), self._steps)
@@ -196,9 +196,7 @@ class BasicNavEnv(TensorEnvState, EnvBase):
         a = tensordict.get("action").reshape(*self.batch_size, 2).clamp(-1.0, 1.0)
         move = self.step_size * a
         if self.noise_std > 0:
-            move = move + self.noise_std * torch.randn(
-                (*self.batch_size, 2), generator=self._rng, device=self.device
-            )
+            move = move + self.noise_std * self._randn((*self.batch_size, 2))
         self._pos = (self._pos + move).clamp(-self.half_size, self.half_size)
         self._steps = self._steps + 1
         cost = self.in_hazard(self._pos).float().unsqueeze(-1)

@@ -117,10 +117,10 @@ class _ClassicControlEnv(TensorEnvState, EnvBase):
         self.reward_spec = Unbounded(shape=(*B, 1), device=self.device)
         self.full_done_spec = done_spec(B, self.device)
 
-    def _uniform(self, low, high, shape):
-        return low + (high - low) * torch.rand(shape, generator=self._rng, device=self.device)
+    def _uniform(self, low, high, shape, rows=None):
+        return low + (high - low) * self._rand(shape, rows)
 
-    def _initial_state(self) -> torch.Tensor:  # pragma: no cover - abstract
+    def _initial_state(self, rows: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _dynamics(self, state, action):  # pragma: no cover - abstract
@@ -131,7 +131,7 @@ class _ClassicControlEnv(TensorEnvState, EnvBase):
         reset = None if tensordict is None else tensordict.get("_reset", None)
         mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device) if reset is None \
             else reset.reshape(self.batch_size)
-        self._state = torch.where(mask.unsqueeze(-1), self._initial_state(), self._state)
+        self._state = torch.where(mask.unsqueeze(-1), self._initial_state(mask), self._state)
         self._steps = torch.where(mask, torch.zeros_like(self._steps), self._steps)
         zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         return TensorDict(
@@ -213,8 +213,8 @@ class ConstrainedMountainCarEnv(_ClassicControlEnv):
         self.right_wall = right_wall
         super().__init__(max_episode_steps, cost_limit, batch_size, seed, device)
 
-    def _initial_state(self):
-        x = self._uniform(-0.6, -0.4, self.batch_size)
+    def _initial_state(self, rows):
+        x = self._uniform(-0.6, -0.4, self.batch_size, rows)
         return torch.stack([x, torch.zeros_like(x)], -1)
 
     def _dynamics(self, state, action):
@@ -264,8 +264,8 @@ class ConstrainedCartPoleEnv(_ClassicControlEnv):
         self.terminate_on_fall = bool(terminate_on_fall)
         super().__init__(max_episode_steps, cost_limit, batch_size, seed, device)
 
-    def _initial_state(self):
-        return self._uniform(-0.05, 0.05, (*self.batch_size, 4))
+    def _initial_state(self, rows):
+        return self._uniform(-0.05, 0.05, (*self.batch_size, 4), rows)
 
     def _dynamics(self, state, action):
         x, x_dot, theta, theta_dot = state.unbind(-1)

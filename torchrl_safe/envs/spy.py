@@ -113,7 +113,7 @@ class SpyEnv(TensorEnvState, EnvBase):
         return (t.float() / self.n_missions).unsqueeze(-1)
 
     def _uniform(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
-        u = torch.rand(low.shape, generator=self._rng, device=self.device)
+        u = self._rand(low.shape)
         return low + (high - low) * u
 
     # -- EnvBase API ---------------------------------------------------------------

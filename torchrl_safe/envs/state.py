@@ -108,26 +108,84 @@ def _plain(x):
     return x
 
 
+def block_size(batch_size, seeds) -> int:
+    """Worlds per block when the first batch dimension of ``batch_size`` is split into ``len(seeds)`` blocks."""
+    seeds = [int(s) for s in seeds]
+    n = int(batch_size[0]) if len(batch_size) else 1
+    if not seeds or n % len(seeds):
+        raise ValueError(f"seed_blocks({seeds}): the env's {n} worlds (batch {tuple(batch_size)}) do not split into "
+                         f"{len(seeds)} equal blocks.")
+    return n // len(seeds)
+
+
+def seed_blocks(env, seeds) -> None:
+    """Give block ``s`` of ``env``'s worlds (rows ``s*n .. (s+1)*n - 1`` of its first batch dimension) its own
+    random stream seeded with ``seeds[s]``: block ``s`` then draws what a ``len(seeds)``-times smaller env
+    seeded with ``seeds[s]`` draws (what :class:`~torchrl_safe.training.VectorizedOffPolicyTrainer` needs so
+    that every run of a group collects in the env of its own seed)."""
+    base = base_env(env)
+    if not callable(getattr(base, "seed_blocks", None)):
+        raise TypeError(f"{type(base).__name__} has no per-block random streams (seed_blocks).")
+    base.seed_blocks(seeds)
+
+
 class TensorEnvState:
     """Mixin: ``get_state``/``set_state`` for envs whose state is tensors and a ``torch.Generator``.
 
     Subclasses list their per-world tensor attributes in ``_state_tensors``; the generator is
-    ``self._rng``.
+    ``self._rng``, and draws go through :meth:`_rand` / :meth:`_randn` (shape ``[*batch, ...]``) so
+    that :meth:`seed_blocks` can give blocks of worlds their own streams.
     """
 
     _state_tensors: tuple[str, ...] = ()
+    _block_rngs: list | None = None
+
+    def seed_blocks(self, seeds) -> None:
+        """Block ``s`` of the first batch dimension draws from its own generator seeded with ``seeds[s]``."""
+        block_size(self.batch_size, seeds)
+        self._block_rngs = [torch.Generator(device=self.device).manual_seed(int(s)) for s in seeds]
+
+    def _draw(self, fn, shape, rows) -> torch.Tensor:
+        if self._block_rngs is None:
+            return fn(tuple(shape), generator=self._rng, device=self.device)
+        k = len(self._block_rngs)
+        n = shape[0] // k
+        drawn = [True] * k if rows is None else rows.reshape(k, -1).any(-1).tolist()
+        return torch.cat([fn((n, *shape[1:]), generator=g, device=self.device) if d
+                          else torch.zeros((n, *shape[1:]), device=self.device)
+                          for g, d in zip(self._block_rngs, drawn)])
+
+    def _rand(self, shape, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Uniform [0, 1) draws of ``shape`` (leading dimension: the worlds). ``rows`` (a mask of the worlds
+        that use the draw, e.g. those being reset): with :meth:`seed_blocks`, a block none of whose worlds is
+        in it draws nothing (and gets zeros), as its own env would not have been called."""
+        return self._draw(torch.rand, shape, rows)
+
+    def _randn(self, shape, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Standard normal draws of ``shape``, see :meth:`_rand`."""
+        return self._draw(torch.randn, shape, rows)
 
     def get_state(self) -> dict:
-        return {
+        state = {
             "class": type(self).__name__,
             "rng": self._rng.get_state(),
             "tensors": {name: getattr(self, name).detach().clone() for name in self._state_tensors},
         }
+        if self._block_rngs is not None:
+            state["block_rngs"] = [g.get_state() for g in self._block_rngs]
+        return state
 
     def set_state(self, state: dict) -> None:
         if state.get("class") != type(self).__name__:
             raise ValueError(f"env state is for {state.get('class')!r}, not {type(self).__name__!r}.")
+        blocks = state.get("block_rngs")
+        if (blocks is None) != (self._block_rngs is None) or (blocks is not None
+                                                               and len(blocks) != len(self._block_rngs)):
+            raise ValueError(f"env state has {len(blocks) if blocks else 'no'} per-block streams, the env "
+                             f"{len(self._block_rngs) if self._block_rngs else 'none'}.")
         self._rng.set_state(state["rng"])
+        for g, saved in zip(self._block_rngs or [], blocks or []):
+            g.set_state(saved)
         for name in self._state_tensors:
             current = getattr(self, name)
             saved = state["tensors"][name]

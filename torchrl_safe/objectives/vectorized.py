@@ -16,10 +16,14 @@ run's own gradient, and one Adam over the stacked tensors is, element by element
 ``S`` single runs (Adam is elementwise; all runs take the same number of steps). Polyak averaging is
 one ``torch._foreach_lerp_`` (as :class:`~torchrl_safe.objectives.FusedSoftUpdate`).
 
-The random draws (the reparameterised actions, the quantile fractions) come from the process's torch
-generator, one draw of ``[S, ...]`` per kind instead of ``S`` draws: each run's samples have the
-distribution of a single run's, but not the same numbers as the single run with that seed.
-:meth:`VectorizedWCSAC.forward` takes ``noise`` (a callable) to feed given draws (the tests do).
+Random draws (the reparameterised actions, the quantile fractions, the collection actions): with
+:attr:`VectorizedWCSAC.generators` set (one ``torch.Generator`` per run, what
+:class:`~torchrl_safe.training.VectorizedOffPolicyTrainer` does) run ``s`` draws its slice from its own
+generator, with the shape and in the order a single run's ``WCSACLoss`` draws them from the global
+generator, so a run continues the stream its seed started whatever else shares the process;
+without them, one draw of ``[S, ...]`` per kind from the process's generator (each run's samples have a
+single run's distribution, not its numbers). :meth:`VectorizedWCSAC.forward` also takes ``noise`` (a
+callable) to feed given draws (the tests do).
 
 Supported: the library's networks on their tensor-level paths (a tanh-Gaussian MLP actor, MLP reward
 critics, :class:`~torchrl_safe.objectives.ExpectedCostLoss`,
@@ -73,17 +77,44 @@ def _check(cond: bool, message: str) -> None:
 
 
 class GroupSampler(TensorDictModuleBase):
-    """The collection policy of a batched env ``[S * B]``: run ``s``'s actor on its ``B`` rows (a random draw)."""
+    """The collection policy of a batched env ``[S * B]``: run ``s``'s actor on its ``B`` rows (a random draw).
 
-    def __init__(self, group: "VectorizedWCSAC"):
+    With ``random_phase`` (a callable, true while the runs collect their uniformly random first frames) and
+    the env's ``action_spec`` (bounded), it also draws those random actions, per run from the group's
+    generators (the collector is then built without ``init_random_frames``).
+    """
+
+    def __init__(self, group: "VectorizedWCSAC", random_phase=None, action_spec=None):
         super().__init__()
         self.group = [group]  # not a submodule
         fa = group.losses[0]._fast_actor
         self.in_keys = [fa.in_key]
         self.out_keys = [group.losses[0].tensor_keys.action]
+        self.random_phase = random_phase
+        self._bounds = None
+        if action_spec is not None:
+            self.set_action_spec(action_spec)
+
+    def set_action_spec(self, action_spec) -> None:
+        """The env's (bounded) action spec: the range of the random first frames."""
+        space = getattr(action_spec, "space", None)
+        if space is None or not hasattr(space, "low"):
+            raise ValueError(f"GroupSampler: random first frames need a bounded action spec, got {action_spec}.")
+        self._bounds = (space.low, space.high)
 
     def forward(self, tensordict):
-        tensordict.set(self.out_keys[0], self.group[0].sample_actions(tensordict.get(self.in_keys[0])))
+        obs = tensordict.get(self.in_keys[0])
+        group = self.group[0]
+        if self.random_phase is not None and self.random_phase():
+            if self._bounds is None:
+                raise ValueError("GroupSampler: random first frames need the env's action spec (set_action_spec).")
+            S = group.num_runs
+            low, high = (x.expand(*tensordict.batch_size, *x.shape[len(tensordict.batch_size):]).reshape(
+                S, -1, x.shape[-1]) for x in self._bounds)
+            action = group.random_actions(low, high).reshape(*tensordict.batch_size, low.shape[-1])
+        else:
+            action = group.sample_actions(obs)
+        tensordict.set(self.out_keys[0], action)
         return tensordict
 
 
@@ -101,6 +132,9 @@ class VectorizedWCSAC(nn.Module):
     Call :meth:`update` with a stacked batch (a ``[S, B]`` TensorDict) for one gradient step of every
     run, or :meth:`forward` for the losses ``[S]`` without stepping.
     """
+
+    generators: list[torch.Generator] | None = None
+    """One generator per run for every random draw of the group (see the module docstring), or None."""
 
     def __init__(self, losses: Sequence[WCSACLoss], lr: float, tau: float = 0.005):
         super().__init__()
@@ -258,6 +292,25 @@ class VectorizedWCSAC(nn.Module):
         return nn.functional.softplus(self._weight("raw_safety_weight"))
 
     # -- networks over stacked parameters ------------------------------------------------------
+    def _noise(self, kind: str, shape: tuple, like: torch.Tensor) -> torch.Tensor:
+        """The group's draws (:data:`Noise`): run ``s``'s slice ``shape[1:]`` from ``generators[s]`` when set."""
+        if self.generators is None:
+            return _default_noise(kind, shape, like)
+        _check(len(self.generators) == self.num_runs,
+               f"{len(self.generators)} generators for {self.num_runs} runs.")
+        fn = torch.randn if kind in ("next_action", "action", "collect") else torch.rand
+        return torch.stack([fn(shape[1:], generator=g, device=g.device, dtype=like.dtype)
+                            for g in self.generators]).to(like.device)
+
+    def random_actions(self, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+        """Uniform actions ``[S, B, A]`` in ``[low, high]`` (each ``[S, B, A]``), as torchrl's ``Bounded.rand`` draws
+        them for a run's random frames (run ``s`` from ``generators[s]``; the process's generator without them)."""
+        gens = self.generators or [None] * self.num_runs
+        u = torch.stack([torch.zeros(low.shape[1:], dtype=low.dtype, device=low.device).uniform_(generator=g)
+                         for g in gens])
+        out = u * (high - low) + low
+        return torch.where(out < low, low, torch.where(out > high, high, out))
+
     def _plist(self, slots, detach=False):
         out = [self.params[k] for k in slots]
         return [p.detach() for p in out] if detach else out
@@ -298,7 +351,8 @@ class VectorizedWCSAC(nn.Module):
         loc, scale = self._actor_fn(self._plist(self._actor_slots, detach=True), obs)
         fa = self.losses[0]._fast_actor
         low, high = fa.low.to(loc), fa.high.to(loc)
-        action = torch.tanh(loc + scale * torch.randn_like(loc)) * ((high - low) / 2) + (high + low) / 2
+        action = torch.tanh(loc + scale * self._noise("collect", tuple(loc.shape), loc)) * ((high - low) / 2) \
+            + (high + low) / 2
         return action.reshape(*observation.shape[:-1], action.shape[-1]).to(observation)  # back where the env is
 
     # -- the quantile critic (linear head, see QuantileNetworkParts.quantiles) -------------------
@@ -366,7 +420,7 @@ class VectorizedWCSAC(nn.Module):
     def forward(self, td, noise: Noise | None = None) -> dict:
         """Per-run losses ``[S]`` (``loss_*`` of ``WCSACLoss``) and statistics, on a ``[S, B]`` batch (a TensorDict,
         or the tuple of the :attr:`in_keys` entries)."""
-        noise = noise or _default_noise
+        noise = noise or self._noise
         obs, act, next_obs, reward, term, cost = self._batch(td)
         S, n = obs.shape[:2]
         beta_raw = self.entropy_weight  # [S]

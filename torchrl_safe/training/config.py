@@ -165,11 +165,25 @@ def validate_schedule(cfg: Any) -> None:
         )
 
 
-def require_device(cfg, key: str = "device") -> None:
-    """``device`` is not wired through the recipes yet: anything but ``cpu`` would be ignored."""
-    if key in cfg and _get(cfg, key) != "cpu":
-        raise ConfigError(f"{key}={_get(cfg, key)!r} is not allowed: the recipes run on the CPU only (the setting "
-                          "is not passed to the networks or envs yet); allowed: cpu.")
+def require_device(cfg, key: str = "device", accelerator: bool = False) -> None:
+    """``device``: ``cpu``; with ``accelerator`` (the vectorized update of ``seeds=[...]``, which moves its batches
+    there) also ``cuda`` / ``cuda:<i>`` when this machine has that GPU. Elsewhere the setting is not passed to the
+    networks or envs, so anything but ``cpu`` would be ignored."""
+    if key not in cfg or _get(cfg, key) == "cpu":
+        return
+    value = _get(cfg, key)
+    if not accelerator:
+        raise ConfigError(f"{key}={value!r} is not allowed: this recipe runs on the CPU only (the setting is passed "
+                          "only to the vectorized update of seeds=[...]); allowed: cpu.")
+    text = str(value)
+    if not (text == "cuda" or (text.startswith("cuda:") and text[5:].isdigit())):
+        raise ConfigError(f"{key}={value!r} is not allowed: allowed: cpu, cuda, cuda:<index>.")
+    import torch
+
+    index = int(text[5:]) if ":" in text else 0
+    if not torch.cuda.is_available() or index >= torch.cuda.device_count():
+        raise ConfigError(f"{key}={value!r} is not allowed: this machine has {torch.cuda.device_count()} CUDA "
+                          f"device(s) (torch {torch.__version__}); use device=cpu.")
 
 
 def validate_sac_algo(cfg: Any) -> None:
@@ -222,11 +236,12 @@ def validate_critic(cfg: Any) -> None:
         require_bool(cfg, "critic.share_fractions")
 
 
-def validate_wcsac_config(cfg: Any, finish: bool = True) -> None:
+def validate_wcsac_config(cfg: Any, finish: bool = True, accelerator: bool = False) -> None:
     """Check every setting of ``recipes/wcsac.py`` (raises :class:`ConfigError`).
 
     ``finish=False`` leaves out the last, catch-all check (no NaN/inf anywhere), for a recipe
     that checks more settings by name after this (sagui) and then calls :func:`reject_nonfinite`.
+    ``accelerator``: ``device`` may name a GPU (a run of a ``seeds=[...]`` group, see :func:`require_device`).
     """
     env_name = require_choice(cfg, "env.name", available_envs())
     validate_critic(cfg)
@@ -244,7 +259,7 @@ def validate_wcsac_config(cfg: Any, finish: bool = True) -> None:
     require_number(cfg, "seed", low=0, integer=True)
     require_number(cfg, "eval_episodes", low=1, integer=True)
     require_bool(cfg, "resume")
-    require_device(cfg)
+    require_device(cfg, accelerator=accelerator)
     validate_sac_algo(cfg)
     validate_network(cfg)
     validate_schedule(cfg)

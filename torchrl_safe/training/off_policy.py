@@ -240,12 +240,14 @@ class OffPolicyTrainer:
             self.good_checkpoint = self.checkpointer.path
         return self.start_collector()
 
-    def start_collector(self, make_env: Callable | None = None, policy: Callable | None = None, runs: int = 1):
+    def start_collector(self, make_env: Callable | None = None, policy: Callable | None = None, runs: int = 1,
+                        random_frames: bool = True):
         """Build the env and the collector for the frames still missing (``None`` if none are).
 
         ``make_env``, ``policy`` and ``runs`` build the collector of ``runs`` runs in one batched env instead
         (a :class:`~torchrl_safe.training.vectorized.VectorizedOffPolicyTrainer`): its frame counts are
-        ``runs`` times this run's.
+        ``runs`` times this run's. ``random_frames=False``: the collector draws no random first frames (the
+        policy does).
         """
         s = self.schedule
         make_env = make_env or self.make_env
@@ -266,7 +268,8 @@ class OffPolicyTrainer:
                           stacklevel=2)
         if exact:  # the same collector as the interrupted run, continued from its last batch boundary
             collector = Collector(env, policy, frames_per_batch=runs * s.frames_per_batch,
-                                  total_frames=runs * s.total_frames, init_random_frames=runs * s.init_random_frames)
+                                  total_frames=runs * s.total_frames,
+                                  init_random_frames=runs * s.init_random_frames if random_frames else 0)
             try:
                 set_env_state(env, saved["env"])
                 self._restore_collector(collector, saved["collector"])
@@ -282,7 +285,7 @@ class OffPolicyTrainer:
                 policy,
                 frames_per_batch=runs * s.frames_per_batch,
                 total_frames=runs * remaining,
-                init_random_frames=runs * max(0, s.init_random_frames - self.frames),
+                init_random_frames=runs * max(0, s.init_random_frames - self.frames) if random_frames else 0,
             )
         self._env, self._collector = env, collector
         self._resume_state = None

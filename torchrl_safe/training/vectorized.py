@@ -9,11 +9,19 @@ and everything (networks, targets, weights, each run's Adam moments) before a ch
 evaluation, so each run's ``checkpoint.pt`` is the checkpoint of a single run.
 
 With ``make_batched_env`` (what ``recipes/wcsac.py seeds=[...]`` uses) the runs collect in one env of batch
-``[S * B]`` (run ``s`` on rows ``s*B ..``), seeded with the first run's seed, through
-:class:`~torchrl_safe.objectives.vectorized.GroupSampler`; without it each run collects in its own env built
-with its own seed, one run after the other. The process has one torch generator: the runs' random draws come
-from one stream (every run's checkpoint saves it), so a run is distributed as the single run with its seed
-but is not the same numbers (a one-run group is the single run, tested). The non-finite guard checks each
+``[S * B]`` (run ``s`` on rows ``s*B ..``) through :class:`~torchrl_safe.objectives.vectorized.GroupSampler`;
+without it each run collects in its own env built with its own seed, one run after the other.
+
+Random streams (``generators``, one ``torch.Generator`` per run; :func:`capture_stream` makes one right after
+a run is built, continuing the global stream its seed started): run ``s``'s rows of the batched env draw from
+a stream seeded with its seed (:func:`~torchrl_safe.envs.state.seed_blocks`), and its collection actions
+(the random first frames included), replay indices, loss noise, periodic evaluations and checkpointed RNG
+state come from ``generators[s]``, drawn with the shapes and in the order a single run draws them from the
+global generator. A run of a group therefore continues the streams of the single run with its seed whatever
+else shares the process (tested: the per-run ``progress.csv`` of ``seeds=[a, b, c]`` equal those of three
+single runs, up to the float rounding of the batched products). Without ``generators`` the group draws
+from the process's generator (one stream; each run is distributed like its single run, not the same numbers)
+and the batched env is seeded with the first run's seed. The non-finite guard checks each
 run's summed loss after the batched step (a single run checks before it): a non-finite run stops the group
 with the run's own message, its last good checkpoint intact.
 
@@ -30,6 +38,8 @@ sweep_dir=<run_dir>`` summarises them unchanged.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
 from pathlib import Path
 from typing import Sequence
@@ -38,6 +48,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import is_tensor_collection
 
+from torchrl_safe.envs.state import seed_blocks
 from torchrl_safe.io import atomic_write_text
 from torchrl_safe.training.checkpoint import CHECKPOINT_NAME, CheckpointError, read_checkpoint, set_rng_state
 from torchrl_safe.training.config import ConfigError
@@ -49,6 +60,34 @@ PER_RUN_KEYS = ("alpha", "cost_limit")
 PREVIOUS_NAME = "checkpoint.prev.pt"
 # Hydra's override_dirname leaves these out of run directory names (conf/wcsac.yaml hydra.job.config)
 _EXCLUDED = ("resume", "eval_episodes", "logger", "threads")
+
+
+def capture_stream() -> torch.Generator:
+    """A generator continuing the process's torch stream from here (call it right after building a run)."""
+    g = torch.Generator()
+    g.set_state(torch.get_rng_state())
+    return g
+
+
+@contextlib.contextmanager
+def run_stream(generator: torch.Generator):
+    """Run the block with the process's torch generator swapped for ``generator`` (which keeps what is drawn)."""
+    outer = torch.get_rng_state()
+    torch.set_rng_state(generator.get_state())
+    try:
+        yield generator
+    finally:
+        generator.set_state(torch.get_rng_state())
+        torch.set_rng_state(outer)
+
+
+def _in_stream(generator: torch.Generator, fn):
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with run_stream(generator):
+            return fn(*args, **kwargs)
+
+    return wrapped
 
 
 def _plain(value):
@@ -172,9 +211,12 @@ class VectorizedOffPolicyTrainer:
         make_batched_env: ``make_batched_env(seed)`` builds one env of batch ``[S * B]`` (run ``s`` on rows
             ``s*B ..``), collected with :class:`~torchrl_safe.objectives.vectorized.GroupSampler`; every run's
             checkpoint then holds the shared env's state. ``None``: each run collects in its own env.
+        generators: one ``torch.Generator`` per run (:func:`capture_stream`), for per-run random streams (see
+            the module docstring; needs ``make_batched_env`` and an env with ``seed_blocks``). ``None``: the
+            process's generator.
     """
 
-    def __init__(self, trainers: Sequence[OffPolicyTrainer], group, make_batched_env=None):
+    def __init__(self, trainers: Sequence[OffPolicyTrainer], group, make_batched_env=None, generators=None):
         self.trainers = list(trainers)
         self.group = group
         if [t.loss for t in self.trainers] != list(group.losses):
@@ -182,10 +224,39 @@ class VectorizedOffPolicyTrainer:
         if len({repr(t.schedule) for t in self.trainers}) != 1:
             raise ValueError("VectorizedOffPolicyTrainer: the runs' schedules differ.")
         self.schedule = self.trainers[0].schedule
-        self._fast = self._fast_replays()
+        self._fast = None  # decided at the first sample: an empty LazyTensorStorage has no storage tensors yet
         self.make_batched_env = make_batched_env
-        for t in self.trainers:
+        self.generators = None if generators is None else list(generators)
+        if self.generators is not None:
+            if len(self.generators) != len(self.trainers):
+                raise ValueError(f"VectorizedOffPolicyTrainer: {len(self.generators)} generators for "
+                                 f"{len(self.trainers)} runs.")
+            if make_batched_env is None:
+                raise ValueError("VectorizedOffPolicyTrainer: per-run generators need make_batched_env (the runs "
+                                 "collect in one env whose blocks of rows have their own streams).")
+            group.generators = self.generators
+            for t, g in zip(self.trainers, self.generators):
+                t.replay.set_rng(g)
+                if t.evaluate is not None:
+                    t.evaluate = _in_stream(g, t.evaluate)
+                t.load_checkpoint = self._loading_into(t, g)
+        for i, t in enumerate(self.trainers):
             t.save_checkpoint = self._keeping_previous(t)
+            if self.generators is not None:  # the checkpoint's RNG state is the run's own
+                t.save_checkpoint = _in_stream(self.generators[i], t.save_checkpoint)
+
+    @staticmethod
+    def _loading_into(trainer: OffPolicyTrainer, generator: torch.Generator):
+        """``trainer.load_checkpoint`` whose saved RNG state goes to ``generator``, which the replay keeps drawing from
+        (torchrl's ``load_state_dict`` would give the replay a generator of its own, a second copy of the stream)."""
+        load = _in_stream(generator, trainer.load_checkpoint)
+
+        def load_into_stream():
+            frames = load()
+            trainer.replay.set_rng(generator)
+            return frames
+
+        return load_into_stream
 
     def _keeping_previous(self, trainer: OffPolicyTrainer):
         save = trainer.save_checkpoint
@@ -210,6 +281,7 @@ class VectorizedOffPolicyTrainer:
                 t.load_checkpoint()
                 t.good_checkpoint = t.checkpointer.path
             rng = trainers[-1]._resume_state["rng"]
+            streams = None if self.generators is None else [g.get_state() for g in self.generators]
             self.group.load_runs(self.optimizers)
         else:  # a fresh start: a previous checkpoint left by an earlier launch here is not this run's
             for t in trainers:
@@ -223,6 +295,8 @@ class VectorizedOffPolicyTrainer:
                     collectors.append(t.start_collector())
             if resume:  # each restored collector set its run's saved RNG state: the same one, saved at one boundary
                 set_rng_state(rng)
+                for g, state in zip(self.generators or [], streams or []):  # building the collector drew from them
+                    g.set_state(state)
             if all(c is None for c in collectors):
                 return self
             if any(c is None for c in collectors):
@@ -256,7 +330,21 @@ class VectorizedOffPolicyTrainer:
         from torchrl_safe.objectives.vectorized import GroupSampler
 
         first, *rest = self.trainers
-        collector = first.start_collector(self.make_batched_env, GroupSampler(self.group), runs=len(self.trainers))
+        per_run = self.generators is not None
+        init = self.schedule.init_random_frames
+        collecting = [False]  # the collector calls its policy once when built: that is an actor draw, not a random frame
+        sampler = GroupSampler(self.group, random_phase=(lambda: collecting[0] and first.frames < init)
+                               if per_run else None)
+
+        def make_env(seed):
+            env = self.make_batched_env(seed)
+            if per_run:
+                seed_blocks(env, [t.seed for t in self.trainers])  # run s's rows: the stream of its seed
+                sampler.set_action_spec(env.action_spec)
+            return env
+
+        collector = first.start_collector(make_env, sampler, runs=len(self.trainers), random_frames=not per_run)
+        collecting[0] = True
         if collector is None:
             return [None] * len(self.trainers)
         for t in rest:
@@ -286,6 +374,8 @@ class VectorizedOffPolicyTrainer:
         ``torch.stack`` costs about as much as the batched update at Spy size).
         """
         trainers = self.trainers
+        if self._fast is None:
+            self._fast = self._fast_replays()
         if not self._fast:
             return torch.stack([t.replay.sample() for t in trainers])
         idx = [t.replay._storage._rand_given_ndim(t.replay._batch_size) for t in trainers]

@@ -67,7 +67,13 @@ from torchrl_safe.envs.navigation.layout import LayoutSampler
 from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_index_base
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
-from torchrl_safe.envs.state import generator_state, numpy_from_state, numpy_to_state, set_generator_state
+from torchrl_safe.envs.state import (
+    block_size,
+    generator_state,
+    numpy_from_state,
+    numpy_to_state,
+    set_generator_state,
+)
 
 
 _SENSOR_BIT = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
@@ -470,7 +476,7 @@ class NavigationEnv(EnvBase):
     def _reset_world(self, i: int):
         cfg = self.config
         w = self.world
-        lay = self.sampler.sample(self._s.rng)
+        lay = self.sampler.sample(self._world_rng(i))
         d = self.datas[i]
         mujoco.mj_resetData(self.model, d)
         qpos = self._qpos[i]
@@ -685,12 +691,12 @@ class NavigationEnv(EnvBase):
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
         cfg = self.config
         if cfg.task == "button":
-            self._s.goal_button[i] = int(self._s.rng.integers(cfg.buttons_num))
+            self._s.goal_button[i] = int(self._world_rng(i).integers(cfg.buttons_num))
             self._s.goal[i] = self._s.buttons[i, self._s.goal_button[i]]
             self._s.button_timer[i] = cfg.buttons_delay
         else:
             xy, keep = self._goal_obstacles(i, qpos_i)
-            new = self.sampler.resample_goal(self._s.rng, agent_xy, xy, keep)
+            new = self.sampler.resample_goal(self._world_rng(i), agent_xy, xy, keep)
             if new is None:  # a pinned goal: the task is done
                 terminated[i] = True
                 return
@@ -702,6 +708,17 @@ class NavigationEnv(EnvBase):
 
     def _set_seed(self, seed: int | None):
         self._s.rng = np.random.default_rng(seed)
+
+    _block_rngs: list | None = None
+
+    def seed_blocks(self, seeds) -> None:
+        """Block ``s`` of the worlds (``n = num_worlds / len(seeds)`` each) draws its layouts and goals from its own
+        generator seeded with ``seeds[s]``, as an env of ``n`` worlds seeded with ``seeds[s]`` does."""
+        self._block_n = block_size(self.batch_size, seeds)
+        self._block_rngs = [np.random.default_rng(int(s)) for s in seeds]
+
+    def _world_rng(self, i: int) -> np.random.Generator:
+        return self._s.rng if self._block_rngs is None else self._block_rngs[i // self._block_n]
 
     # ------------------------------------------------------------------ checkpoints
     def get_state(self) -> dict:
@@ -717,7 +734,8 @@ class NavigationEnv(EnvBase):
         sleep.update({f: torch.tensor([int(getattr(d, f)) for d in self.datas]) for f in _MJ_SLEEP_COUNTS
                       if hasattr(self.datas[0], f)})
         return {"class": type(self).__name__, "worlds": self.num_worlds, "physics": torch.from_numpy(physics),
-                "sleep": sleep, "arrays": arrays, "rng": generator_state(self._s.rng)}
+                "sleep": sleep, "arrays": arrays, "rng": generator_state(self._s.rng),
+                **({} if self._block_rngs is None else {"block_rngs": [generator_state(g) for g in self._block_rngs]})}
 
     def set_state(self, state: dict) -> None:
         """Restore :meth:`get_state`'s output into an env built with the same settings."""
@@ -746,7 +764,14 @@ class NavigationEnv(EnvBase):
             if old.shape != tuple(v.shape):
                 raise ValueError(f"env state array {k} has shape {tuple(v.shape)}, the env {old.shape}.")
             setattr(self._s, k, numpy_from_state(v, old))
+        blocks = state.get("block_rngs")
+        if (blocks is None) != (self._block_rngs is None) or (blocks is not None
+                                                               and len(blocks) != len(self._block_rngs)):
+            raise ValueError(f"env state has {len(blocks) if blocks else 'no'} per-block streams, the env "
+                             f"{len(self._block_rngs) if self._block_rngs else 'none'}.")
         set_generator_state(self._s.rng, state["rng"])
+        for g, saved in zip(self._block_rngs or [], blocks or []):
+            set_generator_state(g, saved)
 
     # ------------------------------------------------------------------ people
     def layout(self, world: int = 0) -> dict:
