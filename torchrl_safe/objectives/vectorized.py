@@ -526,22 +526,9 @@ class VectorizedWCSAC(nn.Module):
         risk_pi = (w * self._floor(self._quantiles(d_head, pi_features, embedding))).sum(-2)
         return rows, risk_buffer, risk_pi, stats
 
-    def _quantile_loss(self, z, target, tau, target_weight):
-        """:meth:`QuantileCostLoss._quantile_loss` over ``[S, n, ...]``."""
-        shape = z.shape[:-2] + (z.shape[-2], target.shape[-2], z.shape[-1])
-        zi, tj = z.unsqueeze(-2).expand(shape), target.unsqueeze(-3).expand(shape)
-        if self.kappa > 0:
-            elementwise = nn.functional.huber_loss(zi, tj, reduction="none", delta=self.kappa)
-        else:
-            elementwise = nn.functional.l1_loss(zi, tj, reduction="none")
-        tau_i = tau.unsqueeze(-1).unsqueeze(-1)
-        if self.fractions == "uniform":
-            scale = 1.0 / (self.num_target_quantiles * (self.kappa if self.kappa > 0 else 1.0))
-            weight = torch.where(tj < zi.detach(), (1.0 - tau_i) * scale, tau_i * scale)
-        else:
-            weight = torch.where(tj < zi.detach(), 1.0 - tau_i, tau_i)
-            weight = weight * (target_weight / self.num_quantiles).unsqueeze(-2).unsqueeze(-1)
-        return (weight * elementwise).sum((-3, -2))
+    # eq 4.3 over [S, n, N, N', M]: the single-run code (it reads only kappa, fractions and the quantile counts,
+    # set above from the runs' critic, and broadcasts over any leading dimensions)
+    _quantile_loss = QuantileCostLoss._quantile_loss
 
     # -- one step --------------------------------------------------------------------------------
     def update(self, td, noise: Noise | None = None) -> dict:
