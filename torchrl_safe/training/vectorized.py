@@ -18,8 +18,9 @@ a stream seeded with its seed (:func:`~torchrl_safe.envs.state.seed_blocks`), an
 (the random first frames included), replay indices, loss noise, periodic evaluations and checkpointed RNG
 state come from ``generators[s]``, drawn with the shapes and in the order a single run draws them from the
 global generator. A run of a group therefore continues the streams of the single run with its seed whatever
-else shares the process (tested: the per-run ``progress.csv`` of ``seeds=[a, b, c]`` equal those of three
-single runs, up to the float rounding of the batched products). Without ``generators`` the group draws
+else shares the process (tested: the per-run ``progress.csv`` and ``eval.json`` of ``seeds=[5, 0]`` on the Spy
+game equal those of ``seed=5`` and ``seed=0`` to 1e-4; on PointGoal, where MuJoCo's contacts amplify the float
+rounding of the batched products, each equals its one-run group's to 1e-2). Without ``generators`` the group draws
 from the process's generator (one stream; each run is distributed like its single run, not the same numbers)
 and the batched env is seeded with the first run's seed. The non-finite guard checks each
 run's summed loss after the batched step (a single run checks before it): a non-finite run stops the group
