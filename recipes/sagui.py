@@ -38,6 +38,7 @@ from torchrl.envs.utils import ExplorationType
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from torchrl_safe.collectors import MODES, GuideStudentPolicy, MixtureReplay, add_switch_state  # noqa: E402
+from torchrl_safe.collectors.switch_policy import GUIDE_ACTED_KEY  # noqa: E402
 from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
 from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table, plot_training_curves, run_episodes  # noqa: E402
@@ -180,17 +181,22 @@ def observation_keys(env) -> list:
 
 
 class EpisodeTap:
-    """A replay buffer wrapper that also records the training episodes (pi_b's interactions)."""
+    """A replay buffer wrapper that also records the training episodes (pi_b's interactions)
+    and how many of the collected steps the guide acted in."""
 
     def __init__(self, replay):
         self.replay = replay
         self.frames = 0
+        self.guide_frames = 0
         self.episodes: list[tuple[int, float, float]] = []  # (frames at the end, return, cost)
 
     def extend(self, data):
         nxt = data.get("next")
         done = nxt.get("done").reshape(-1)
         self.frames += done.numel()
+        acted = data.get(GUIDE_ACTED_KEY, None)
+        if acted is not None:
+            self.guide_frames += int(acted.reshape(done.numel(), -1).any(-1).sum())
         if bool(done.any()):
             ret = nxt.get("episode_reward").reshape(done.numel(), -1).sum(-1)[done]
             cost = nxt.get(EPISODE_COST_KEY).reshape(done.numel(), -1).sum(-1)[done]
@@ -212,11 +218,13 @@ class EpisodeTap:
         return len(self.replay)
 
     def state_dict(self):
-        return {"replay": self.replay.state_dict(), "frames": self.frames, "episodes": self.episodes}
+        return {"replay": self.replay.state_dict(), "frames": self.frames, "guide_frames": self.guide_frames,
+                "episodes": self.episodes}
 
     def load_state_dict(self, state):
         self.replay.load_state_dict(state["replay"])
         self.frames, self.episodes = state["frames"], [tuple(e) for e in state["episodes"]]
+        self.guide_frames = int(state.get("guide_frames", 0))
 
 
 # -- guide (Algorithm 3) -------------------------------------------------------------------------
@@ -332,7 +340,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     batch = cfg.schedule.batch_size
     if mode == "control_switch":
         replay = MixtureReplay(max(batch, cfg.schedule.buffer_size // 2), cfg.sampling.student_fraction,
-                               require_both=bool(cfg.sampling.get("require_both", True)), batch_size=batch)
+                               require_both=bool(cfg.sampling.get("require_both") or False), batch_size=batch)
     else:
         replay = build_replay(cfg.schedule.buffer_size, batch)
     tap = EpisodeTap(replay)
@@ -347,13 +355,21 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
         rows = read_json(run_dir / "curves.json", "the curves.json a SaGui student run writes")["rows"]
         curves = [r for r in rows if r["frames"] <= resume_frames]
 
+    epoch_start = {"frames": curves[-1]["frames"] if curves else 0,
+                   "guide_frames": curves[-1].get("guide_frames_total", 0) if curves else 0}
+
     def test_epoch(_episodes: int) -> dict:
         frames = tap.frames
-        last = curves[-1]["frames"] if curves else 0
-        train_ret, train_cost, n = tap.since(last)
+        train_ret, train_cost, n = tap.since(epoch_start["frames"])
+        epoch_steps = max(1, frames - epoch_start["frames"])
+        # The epoch's schedule: the KL weight w of eq 5.6 (reg=sagui: w = omega), omega itself, the guide's
+        # share of the epoch's collected steps and the gradient steps so far.
         row = {"frames": frames, "behaviour_return": train_ret, "behaviour_cost": train_cost, "train_episodes": n,
                "p_guide": float(policy.p_guide), "kl_weight": float(loss.kl_weight),
-               "safety_weight": float(loss.safety_weight.detach().mean())}
+               "safety_weight": float(loss.safety_weight.detach().mean()),
+               "guide_share": (tap.guide_frames - epoch_start["guide_frames"]) / epoch_steps,
+               "guide_frames_total": tap.guide_frames, "updates": trainer.updates}
+        epoch_start.update(frames=frames, guide_frames=tap.guide_frames)
         if cfg.test_episodes:
             target = run_episodes(test_plain, actor, cfg.test_episodes, exploration=exploration)
             behaviour_policy = GuideStudentPolicy(actor, guide, mode=mode, ratio_clip=tuple(cfg.sampling.ratio_clip),

@@ -35,8 +35,8 @@ def test_batched_collector_shapes_are_flattened():
     assert replay.extend(td) == (3, 3)
 
 
-def test_ready_needs_a_batch_in_both_buffers():
-    replay = MixtureReplay(capacity=100)
+def test_require_both_waits_for_a_batch_in_both_buffers():
+    replay = MixtureReplay(capacity=100, require_both=True)  # the published code's rule
     replay.extend(batch([False] * 50))
     assert not replay.ready(32)
     with pytest.raises(RuntimeError, match="guide buffer is empty"):
@@ -65,12 +65,23 @@ def test_default_batch_size_and_state_round_trip():
         MixtureReplay(10).sample()
 
 
-def test_without_require_both_a_lone_buffer_serves_whole_batches():
-    replay = MixtureReplay(capacity=100, batch_size=16, require_both=False)
+def test_by_default_updates_never_stall_on_an_empty_buffer():
+    # A student that pays no cost never hands control to the guide: its buffer stays empty.
+    replay = MixtureReplay(capacity=100, batch_size=16)
     replay.extend(batch([False] * 20))
     assert replay.ready()
-    assert not replay.sample()["guide_acted"].any()
-    replay.extend(batch([True] * 2))
-    assert int(replay.sample()["guide_acted"].sum()) == 2  # the guide's 2 samples, 14 student ones
-    replay.extend(batch([True] * 30))
-    assert int(replay.sample()["guide_acted"].sum()) == 4  # the exact 12 + 4 split again
+    assert replay.sample().shape == (16,) and not replay.sample()["guide_acted"].any()
+    # until both hold a batch the two are sampled as one buffer: rows in proportion to their sizes
+    replay.extend(batch([True] * 4))  # 20 student, 4 guide: 16 * 4 / 24 = 2.67 -> 3 guide rows
+    assert replay.sample_counts() == (13, 3)
+    assert int(replay.sample()["guide_acted"].sum()) == 3
+    replay.extend(batch([True] * 11))  # 15 guide rows < 16: still proportional (16 * 15 / 35 -> 7)
+    assert replay.sample_counts() == (9, 7)
+    replay.extend(batch([True]))  # both hold a batch: the exact 12 + 4 split from now on
+    assert replay.sample_counts() == (12, 4)
+    assert int(replay.sample()["guide_acted"].sum()) == 4
+    replay.extend(batch([True] * 60))  # whatever the sizes
+    assert int(replay.sample()["guide_acted"].sum()) == 4
+    lone_guide = MixtureReplay(capacity=100, batch_size=8)
+    lone_guide.extend(batch([True] * 8))
+    assert lone_guide.ready() and lone_guide.sample()["guide_acted"].all()

@@ -56,8 +56,14 @@ def test_guide_then_student_end_to_end(tmp_path):
     metrics = recipe.train_student(cfg, tmp_path / "guide", tmp_path / "student")
     rows = json.loads((tmp_path / "student" / "curves.json").read_text())["rows"]
     assert [r["frames"] for r in rows] == [200, 400]
-    for key in ("behaviour_cost", "behaviour_return", "target_cost", "target_return", "test_behaviour_cost"):
+    for key in ("behaviour_cost", "behaviour_return", "target_cost", "target_return", "test_behaviour_cost",
+                "kl_weight", "safety_weight", "guide_share", "updates"):
         assert key in rows[0]
+    # the schedule of each epoch: eq 5.6's KL weight is omega (reg=sagui), updates run from frame 100 whatever
+    # the guide buffer holds (2 per 100 frames), and the guide's share of steps is a fraction
+    assert [r["updates"] for r in rows] == [4, 8]
+    assert all(r["kl_weight"] == pytest.approx(r["safety_weight"]) for r in rows)
+    assert all(0.0 <= r["guide_share"] <= 1.0 for r in rows)
     assert (tmp_path / "student" / "curves.png").exists()
     assert (tmp_path / "student" / "policy.pt").exists()
     assert metrics["expected_cost"] >= 0.0

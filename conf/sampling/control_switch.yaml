@@ -6,4 +6,5 @@ sampling:
   ratio_clip: [0.1, 2.0]     # [I_l, I_u] of eq 5.8
   ratio_in_square: false     # true: the published ((target - Q) * rho)^2 critic errors (default: rho * error^2)
   student_fraction: 0.75     # P_D° (section 5.4.1)
-  require_both: true         # published: updates wait until both buffers hold a batch; false tops up from one
+  require_both: false        # false: sample what the buffers hold (in proportion) until both hold a batch;
+                             # true (published): updates wait until both hold a batch (a student paying no cost never trains)

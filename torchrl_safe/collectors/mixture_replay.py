@@ -6,6 +6,12 @@ Control-switch sampling (Algorithm 6, lines 8-12) stores the guide's transitions
 ``B`` holds exactly ``⌊P·B + 1/2⌋`` student samples and ``B - round(P·B)`` guide samples
 (192 + 64 of 256, 24 + 8 of 32), rather than torchrl's ``ReplayBufferEnsemble``, whose split is
 only right on average.
+
+While one buffer holds less than a batch (early in training: the student has not paid a cost
+yet, so the guide has not acted), the two buffers are sampled as one: a batch's rows are
+split in proportion to the buffers' sizes, so updates start as soon as the buffers hold a batch
+together and never stall on an empty buffer. The published code instead waits until both hold
+a batch (``require_both=True``); with a student that pays no cost it never updates.
 """
 
 from __future__ import annotations
@@ -29,10 +35,11 @@ class MixtureReplay:
         student_fraction: :math:`P_{\\mathcal D^\\circ}`, the share of every batch drawn from the
             student's buffer (0.75).
         split_key: the bool entry telling which policy acted (``"guide_acted"``).
-        require_both: ``True`` (published): :meth:`ready` waits until both buffers hold a batch.
-            ``False``: updates may start once the buffers hold a batch together; until both hold
-            their share, a batch is topped up from the other buffer (a student that never pays a
-            cost would otherwise never be trained).
+        require_both: ``False`` (default): updates may start once the buffers hold a batch
+            together; until both hold a batch, rows are drawn from the two in proportion to
+            their sizes (one buffer as it were), then with the exact ``student_fraction`` split.
+            ``True`` (published): :meth:`ready` waits until both buffers hold a batch (a
+            student that never pays a cost is then never trained).
         batch_size: the default batch size of :meth:`sample` and :meth:`ready` (so the buffer can
             stand in for a torchrl replay buffer in a training loop).
         device: the storage device.
@@ -43,7 +50,7 @@ class MixtureReplay:
         capacity: int,
         student_fraction: float = 0.75,
         split_key=GUIDE_ACTED_KEY,
-        require_both: bool = True,
+        require_both: bool = False,
         batch_size: int | None = None,
         device="cpu",
     ):
@@ -92,23 +99,26 @@ class MixtureReplay:
         return int(batch_size)
 
     def ready(self, batch_size: int | None = None) -> bool:
-        """True once both buffers hold at least ``batch_size`` samples (updates may start)."""
+        """True once the buffers hold ``batch_size`` samples together (``require_both``: each of them)."""
         batch_size = self._batch(batch_size)
         if not self.require_both:
             return len(self) >= batch_size
         return len(self.student) >= batch_size and len(self.guide) >= batch_size
 
-    def sample(self, batch_size: int | None = None) -> TensorDictBase:
-        """A batch of exactly ``⌊P·B + 1/2⌋`` student and the rest guide samples (student first)."""
+    def sample_counts(self, batch_size: int | None = None) -> tuple[int, int]:
+        """``(student, guide)`` counts of the next batch: the exact split once both buffers hold a
+        batch (always with ``require_both``), else in proportion to the buffers' sizes."""
         batch_size = self._batch(batch_size)
-        n_student, n_guide = self.split_counts(batch_size)
-        if not self.require_both:  # top up from the other buffer while one lacks its share
-            if len(self.guide) < n_guide:
-                n_guide = len(self.guide)
-                n_student = batch_size - n_guide
-            elif len(self.student) < n_student:
-                n_student = len(self.student)
-                n_guide = batch_size - n_student
+        n_s, n_g = len(self.student), len(self.guide)
+        if self.require_both or (n_s >= batch_size and n_g >= batch_size) or n_s + n_g == 0:
+            return self.split_counts(batch_size)
+        n_guide = int(math.floor(batch_size * n_g / (n_s + n_g) + 0.5))
+        return batch_size - n_guide, n_guide
+
+    def sample(self, batch_size: int | None = None) -> TensorDictBase:
+        """A batch of :meth:`sample_counts` student and guide samples (student rows first)."""
+        batch_size = self._batch(batch_size)
+        n_student, n_guide = self.sample_counts(batch_size)
         for name, n, buf in (("student", n_student, self.student), ("guide", n_guide, self.guide)):
             if n and len(buf) == 0:
                 raise RuntimeError(f"MixtureReplay: the {name} buffer is empty; check ready(batch_size) first.")
