@@ -214,3 +214,93 @@ def test_linear_decay_anneals_itself_every_n_frames():
     assert int(policy.frames) == 42
     assert acted[:, :9].all()
     assert policy.p_guide.item() == 0.0
+
+
+# -- the look-ahead switch (a departure from Algorithm 6) ------------------------------------
+class ScriptedCritic(torch.nn.Module):
+    """Q^c(Xi(s), a) = table[t] (t read from the guide observation hazard_obs = [t, -t]) + scale * a."""
+
+    def __init__(self, table, action_scale=0.0):
+        super().__init__()
+        self.table = torch.as_tensor(table, dtype=torch.float32)
+        self.action_scale = action_scale
+
+    def forward(self, obs, action):
+        t = obs[..., :1].long().clamp(max=len(self.table) - 1)
+        return self.table[t] + self.action_scale * action
+
+
+def scripted_critic(table, action_scale=0.0):
+    from tensordict.nn import TensorDictModule
+
+    return TensorDictModule(ScriptedCritic(table, action_scale), in_keys=["observation", "action"],
+                            out_keys=["cost_value"])
+
+
+def lookahead_policy(table, return_control, safe_steps=10, action_scale=0.0, threshold=0.5):
+    return make_policy("lookahead_switch", guide_cost_critic=scripted_critic(table, action_scale),
+                       threshold=threshold, return_control=return_control, safe_steps=safe_steps)
+
+
+DANGER = [0, 1, 0, 0, 1, 0]  # the critic judges the proposals at steps 1 and 4 unsafe
+
+
+def test_lookahead_guide_acts_exactly_when_the_critic_exceeds_the_threshold():
+    env, policy = make_env((9, 9), horizon=6), lookahead_policy(DANGER, "immediately")
+    data = collect(policy, env, frames=2 * 12, frames_per_batch=2 * 12)  # two episodes per world
+    acted = data["guide_acted"][..., 0]
+    assert acted.tolist() == [[bool(x) for x in DANGER] * 2] * 2
+    assert data["lookahead_cost"][..., 0].tolist() == [[float(x) for x in DANGER] * 2] * 2
+    # eq 5.8 unchanged: ratio 1 where the student acted, the clipped pi°/pi_b where the guide did
+    ratio = data["importance_ratio"][..., 0]
+    assert (ratio[~acted] == 1.0).all()
+    expected = (data["student_log_prob"] - data["behaviour_log_prob"]).exp().clamp(0.1, 2.0)[..., 0]
+    assert torch.allclose(ratio[acted], expected[acted])
+    assert torch.equal(data["behaviour_log_prob"][acted], data["guide_log_prob"][acted])
+
+
+def test_lookahead_never_returns_control_within_an_episode():
+    env, policy = make_env((9,), horizon=6), lookahead_policy(DANGER, "never")
+    acted = collect(policy, env, frames=12)["guide_acted"][0, :, 0]
+    assert acted.tolist() == [False, True, True, True, True, True] * 2  # reset gives it back
+
+
+def test_lookahead_returns_control_after_k_safe_proposals():
+    # k = 2: unsafe at step 1 -> guide; steps 2 (1st safe) guide, 3 (2nd safe) student; unsafe at 4 -> guide, 5 guide
+    env, policy = make_env((9,), horizon=6), lookahead_policy(DANGER, "after_k", safe_steps=2)
+    data = collect(policy, env, frames=12)
+    assert data["guide_acted"][0, :, 0].tolist() == [False, True, True, False, True, True] * 2
+    assert data["safe_proposals"][0, :, 0].tolist() == [0, 0, 1, 0, 0, 1] * 2
+    # k = 1 is "immediately"
+    env, policy = make_env((9,), horizon=6), lookahead_policy(DANGER, "after_k", safe_steps=1)
+    assert collect(policy, env, frames=6)["guide_acted"][0, :, 0].tolist() == [bool(x) for x in DANGER]
+
+
+def test_lookahead_judges_the_students_proposed_action():
+    # Q^c = a: every proposal a > 0 is unsafe, so every executed student action is <= 0.
+    env, policy = make_env((9, 9, 9), horizon=6), lookahead_policy([0.0], "immediately", action_scale=1.0,
+                                                                    threshold=0.0)
+    data = collect(policy, env, frames=3 * 30)
+    acted = data["guide_acted"][..., 0]
+    assert acted.any() and (~acted).any()
+    assert (data["action"][~acted] <= 0).all()
+    assert (data["lookahead_cost"][acted] > 0).all()
+    assert (data["lookahead_cost"][~acted] == data["action"][~acted]).all()  # the proposal that was executed
+
+
+def test_lookahead_bad_settings_and_evaluation_as_student():
+    with pytest.raises(ValueError, match="guide_cost_critic"):
+        make_policy("lookahead_switch", threshold=0.5)
+    with pytest.raises(ValueError, match="threshold=None"):
+        make_policy("lookahead_switch", guide_cost_critic=scripted_critic(DANGER))
+    with pytest.raises(ValueError, match="return_control='later'"):
+        lookahead_policy(DANGER, "later")
+    with pytest.raises(ValueError, match="safe_steps=0"):
+        lookahead_policy(DANGER, "after_k", safe_steps=0)
+    env, policy = make_env((9,), horizon=6), lookahead_policy(DANGER, "immediately")
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        data = env.rollout(6, policy)
+    assert not data["guide_acted"].any()
+    with policy.acting_as_student():
+        assert not env.rollout(6, policy)["guide_acted"].any()
+    assert env.rollout(6, policy)["guide_acted"][0, :, 0].tolist() == [bool(x) for x in DANGER]

@@ -4,7 +4,9 @@ from torchrl_safe.collectors.log_prob import tanh_normal_log_prob, tanh_normal_s
 from torchrl_safe.collectors.mixture_replay import MixtureReplay
 from torchrl_safe.collectors.switch_policy import (
     MODES,
+    RETURN_CONTROL,
     GuideStudentPolicy,
+    MappedGuide,
     add_switch_state,
     switch_state_primer,
 )
@@ -12,6 +14,8 @@ from torchrl_safe.collectors.switch_policy import (
 __all__ = [
     "GuideStudentPolicy",
     "MODES",
+    "MappedGuide",
+    "RETURN_CONTROL",
     "MixtureReplay",
     "add_switch_state",
     "switch_state_primer",

@@ -21,11 +21,24 @@ Modes (``mode=``):
   episode). :meth:`GuideStudentPolicy.decay` lowers both by :math:`\nu` (``decay_rate``) once per
   iteration; :meth:`GuideStudentPolicy.set_probabilities` sets them directly.
 * ``"guide_only"`` (GUISAM) and ``"student_only"`` (STUSAM).
+* ``"lookahead_switch"`` (**not in the text**, a departure from Algorithm 6): before the
+  student's proposed action :math:`a^\circ_t` is executed, the guide's cost critic judges it,
+  :math:`Q^c_\diamond(\Xi(s_t), a^\circ_t)`; above ``threshold`` the guide acts instead.
+  Control returns to the student per ``return_control``: ``"never"`` (the guide keeps it
+  until the episode ends, as in Algorithm 6), ``"after_k"`` (once ``safe_steps`` consecutive
+  proposals of the student were judged safe; the student acts on the ``k``-th) or
+  ``"immediately"`` (the guide acts on exactly the steps whose proposal is judged unsafe,
+  ``after_k`` with ``k = 1``). Why: Algorithm 6 hands control over on the step *after* the
+  first cost, i.e. once the robot is already inside the hazard; on ``sagui_static`` (a 0.7 m
+  hazard, d = 5) even full reverse thrust then leaves a point robot 6-36 steps inside, so
+  :math:`\pi_b` can only meet d on average. Judging the action before it is taken keeps the
+  student out. The importance ratios (eq 5.8), the two buffers and the distillation are the
+  same as with ``"control_switch"``, which stays exactly as the text has it.
 
-Per-episode state (the control-switch latch, the linear-decay episode mode and choice) lives in
-spec'd entries that reset clears, never in module attributes: :func:`add_switch_state` appends a
-:class:`~torchrl.envs.TensorDictPrimer` declaring ``"guide_control"`` and ``"stepwise_episode"``
-and an :class:`~torchrl.envs.InitTracker` to an env. The policy writes the updated state at the
+Per-episode state (the control-switch latch, the linear-decay episode mode and choice, the
+look-ahead switch's count of safe proposals) lives in spec'd entries that reset clears, never in
+module attributes: :func:`add_switch_state` appends a :class:`~torchrl.envs.TensorDictPrimer`
+declaring ``"guide_control"``, ``"stepwise_episode"`` and ``"safe_proposals"`` and an :class:`~torchrl.envs.InitTracker` to an env. The policy writes the updated state at the
 root; the primer carries it to ``("next", ...)`` and reset puts it back to ``False`` for exactly
 the worlds that restart.
 
@@ -37,6 +50,8 @@ On every step the policy writes (keys are settings):
 * ``"student_log_prob"``: :math:`\log \pi^\circ(a_t|s_t)`;
 * ``"guide_log_prob"``: :math:`\log \pi^\diamond(a_t|\Xi(s_t))` (the reward :math:`r^\diamond_t`
   of Algorithm 4, line 13);
+* ``"lookahead_cost"`` (``"lookahead_switch"`` only): :math:`Q^c_\diamond(\Xi(s_t), a^\circ_t)` of
+  the student's proposal;
 * ``"importance_ratio"``: eq 5.8, :math:`\mathcal I = \mathrm{clip}(\pi^\circ(a|s) / \pi_b(a|s),
   \mathcal I_l, \mathcal I_u)`, exactly 1 when the student acted.
 
@@ -55,7 +70,7 @@ import contextlib
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Categorical, Composite
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import TanhNormal
@@ -65,7 +80,8 @@ from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.transforms.safety_mapping import GUIDE_OBSERVATION_KEY
 
 _NON_RANDOM = (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN, ExplorationType.MEDIAN)
-MODES = ("control_switch", "linear_decay", "guide_only", "student_only")
+MODES = ("control_switch", "linear_decay", "guide_only", "student_only", "lookahead_switch")
+RETURN_CONTROL = ("never", "after_k", "immediately")
 
 GUIDE_CONTROL_KEY = "guide_control"
 STEPWISE_KEY = "stepwise_episode"
@@ -75,16 +91,20 @@ BEHAVIOUR_LOG_PROB_KEY = "behaviour_log_prob"
 STUDENT_LOG_PROB_KEY = "student_log_prob"
 GUIDE_LOG_PROB_KEY = "guide_log_prob"
 IMPORTANCE_RATIO_KEY = "importance_ratio"
+SAFE_COUNT_KEY = "safe_proposals"
+LOOKAHEAD_COST_KEY = "lookahead_cost"
 
 
 def switch_state_primer(batch_size, device=None) -> TensorDictPrimer:
-    """The primer declaring the per-episode switch state (bool ``[*B, 1]`` entries, reset to False)."""
+    """The primer declaring the per-episode switch state (bool ``[*B, 1]`` entries and the int64
+    count of safe proposals, reset to False / 0)."""
     shape = (*torch.Size(batch_size), 1)
     return TensorDictPrimer(
         Composite(
             {
-                key: Categorical(2, shape=shape, dtype=torch.bool, device=device)
-                for key in (GUIDE_CONTROL_KEY, STEPWISE_KEY)
+                **{key: Categorical(2, shape=shape, dtype=torch.bool, device=device)
+                   for key in (GUIDE_CONTROL_KEY, STEPWISE_KEY)},
+                SAFE_COUNT_KEY: Unbounded(shape=shape, dtype=torch.long, device=device),
             },
             shape=torch.Size(batch_size),
             device=device,
@@ -133,6 +153,15 @@ class GuideStudentPolicy(TensorDictModuleBase):
             the root (it is an observation entry, so ``step_mdp`` carries it there).
         action_key: the action entry written.
         eps: the clip of the rescaled action before ``atanh`` when scoring the other policy's action.
+        guide_cost_critic: ``"lookahead_switch"``: the guide's cost critic
+            :math:`Q^c_\diamond(s, a)`, a module reading (observation, action) entries and writing
+            ``cost_value_key`` (e.g. from :func:`~torchrl_safe.modules.load_critic`); fed with
+            :math:`\Xi(s)` and the student's proposed action.
+        threshold: ``"lookahead_switch"``: the guide acts when the critic's value exceeds it
+            (with several costs: when any does).
+        return_control: ``"lookahead_switch"``: ``"never"``, ``"after_k"`` or ``"immediately"``.
+        safe_steps: ``k`` of ``"after_k"`` (>= 1).
+        cost_value_key: the entry the guide's cost critic writes.
     """
 
     def __init__(
@@ -149,6 +178,11 @@ class GuideStudentPolicy(TensorDictModuleBase):
         cost_key=COST_KEY,
         action_key="action",
         eps: float = 1e-6,
+        guide_cost_critic=None,
+        threshold: float | None = None,
+        return_control: str = "after_k",
+        safe_steps: int = 10,
+        cost_value_key="cost_value",
     ):
         super().__init__()
         if mode not in MODES:
@@ -163,6 +197,20 @@ class GuideStudentPolicy(TensorDictModuleBase):
             raise ValueError(f"decay_rate={decay_rate} is not allowed: it lies in [0, 1].")
         if decay_every is not None and int(decay_every) < 1:
             raise ValueError(f"decay_every={decay_every} is not allowed: it must be a positive frame count or None.")
+        if return_control not in RETURN_CONTROL:
+            raise ValueError(f"return_control={return_control!r} is not allowed; allowed: {RETURN_CONTROL}.")
+        if isinstance(safe_steps, bool) or int(safe_steps) != safe_steps or int(safe_steps) < 1:
+            raise ValueError(f"safe_steps={safe_steps!r} is not allowed: it must be an integer >= 1.")
+        if mode == "lookahead_switch":
+            if guide_cost_critic is None:
+                raise ValueError("mode='lookahead_switch' needs guide_cost_critic=<the guide's cost critic> "
+                                 "(a guide policy.pt saved with its cost critic: load_critic).")
+            if threshold is None or not torch.isfinite(torch.tensor(float(threshold))):
+                raise ValueError(f"threshold={threshold!r} is not allowed with mode='lookahead_switch': "
+                                 "it needs a finite number.")
+            critic_in = list(guide_cost_critic.in_keys)
+            if len(critic_in) != 2:
+                raise ValueError(f"The guide's cost critic reads {critic_in}: it must read (observation, action).")
         guide_in = list(guide.in_keys)
         if len(guide_in) != 1:
             raise ValueError(
@@ -179,13 +227,19 @@ class GuideStudentPolicy(TensorDictModuleBase):
         self.cost_key = cost_key
         self.action_key = action_key
         self.eps = float(eps)
+        self.guide_cost_critic = guide_cost_critic
+        self.threshold = None if threshold is None else float(threshold)
+        self.return_control = return_control
+        self.safe_steps = int(safe_steps)
+        self.cost_value_key = cost_value_key
         self.register_buffer("p_guide", torch.tensor(float(p_guide)))
         self.register_buffer("p_stepwise", torch.tensor(float(p_stepwise)))
         self.decay_every = None if decay_every is None else int(decay_every)
         self.register_buffer("frames", torch.zeros((), dtype=torch.long))
         self._as_student = False
         self.in_keys = list(dict.fromkeys(
-            [*student.in_keys, guide_observation_key, cost_key, IS_INIT_KEY, GUIDE_CONTROL_KEY, STEPWISE_KEY]
+            [*student.in_keys, guide_observation_key, cost_key, IS_INIT_KEY, GUIDE_CONTROL_KEY, STEPWISE_KEY,
+             SAFE_COUNT_KEY]
         ))
         self.out_keys = [
             action_key,
@@ -196,7 +250,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
             IMPORTANCE_RATIO_KEY,
             GUIDE_CONTROL_KEY,
             STEPWISE_KEY,
-        ]
+        ] + ([SAFE_COUNT_KEY, LOOKAHEAD_COST_KEY] if mode == "lookahead_switch" else [])
 
     # -- schedule (linear-decay) ---------------------------------------------------------
     def decay(self) -> None:
@@ -248,7 +302,32 @@ class GuideStudentPolicy(TensorDictModuleBase):
     def _bernoulli(self, p: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         return torch.rand(like.shape, device=like.device) < p
 
-    def _choose(self, td: TensorDictBase, like: torch.Tensor):
+    def lookahead_cost(self, guide_obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        r""":math:`Q^c_\diamond(\Xi(s), a)` of the guide's cost critic, the max over the costs, ``[*B, 1]``."""
+        obs_key, act_key = self.guide_cost_critic.in_keys
+        td = TensorDict({obs_key: guide_obs, act_key: action}, batch_size=guide_obs.shape[:-1])
+        value = self.guide_cost_critic(td).get(self.cost_value_key)
+        return value.reshape(*guide_obs.shape[:-1], -1).amax(-1, keepdim=True)
+
+    def _lookahead(self, td, like, is_init, control, guide_obs, student_action):
+        """The look-ahead switch: the guide acts when the student's proposal is judged unsafe."""
+        q = self.lookahead_cost(guide_obs, student_action)
+        danger = q > self.threshold
+        count = td.get(SAFE_COUNT_KEY, None)
+        count = torch.zeros(like.shape, dtype=torch.long, device=like.device) if count is None \
+            else count.to(torch.long).reshape(like.shape)
+        count = torch.where(is_init, torch.zeros_like(count), count)
+        if self.return_control == "never":
+            control = control | danger
+        else:
+            k = 1 if self.return_control == "immediately" else self.safe_steps
+            count = torch.where(control & ~danger, count + 1, torch.zeros_like(count))
+            release = control & (count >= k)  # the k-th safe proposal in a row: the student acts on it
+            control = (control & ~release) | danger
+            count = torch.where(release, torch.zeros_like(count), count)
+        return control, count, q
+
+    def _choose(self, td: TensorDictBase, like: torch.Tensor, guide_obs=None, student_action=None):
         """The per-world choice ``b_t = guide`` and the updated per-episode state."""
         is_init = self._state(td, IS_INIT_KEY, like)
         control = self._state(td, GUIDE_CONTROL_KEY, like) & ~is_init
@@ -257,6 +336,10 @@ class GuideStudentPolicy(TensorDictModuleBase):
             guide = torch.ones_like(control)
         elif self.mode == "student_only":
             guide = torch.zeros_like(control)
+        elif self.mode == "lookahead_switch":
+            control, count, q = self._lookahead(td, like, is_init, control, guide_obs, student_action)
+            self._lookahead_state = (count, q)
+            guide = control
         elif self.mode == "control_switch":
             cost = td.get(self.cost_key, None)
             if cost is None:
@@ -300,7 +383,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
             control = self._state(tensordict, GUIDE_CONTROL_KEY, like)
             stepwise = self._state(tensordict, STEPWISE_KEY, like)
         else:
-            guide, control, stepwise = self._choose(tensordict, like)
+            guide, control, stepwise = self._choose(tensordict, like, guide_obs, s_action)
             self._count_frames(guide.numel())
 
         if guide.any():
@@ -334,4 +417,47 @@ class GuideStudentPolicy(TensorDictModuleBase):
         tensordict.set(IMPORTANCE_RATIO_KEY, ratio.detach())
         tensordict.set(GUIDE_CONTROL_KEY, control)
         tensordict.set(STEPWISE_KEY, stepwise)
+        if self.mode == "lookahead_switch":
+            if as_student:  # pi° alone: the state is carried, the proposal still scored
+                count = tensordict.get(SAFE_COUNT_KEY, None)
+                count = torch.zeros(lead, dtype=torch.long, device=s_action.device) if count is None \
+                    else count.to(torch.long)
+                q = self.lookahead_cost(guide_obs, s_action)
+            else:
+                count, q = self._lookahead_state
+            tensordict.set(SAFE_COUNT_KEY, count)
+            tensordict.set(LOOKAHEAD_COST_KEY, q.detach())
+        return tensordict
+
+
+class MappedGuide(TensorDictModuleBase):
+    r"""The guide acting alone in the student's env: :math:`\pi^\diamond(\cdot|\Xi(s))`.
+
+    Reads the guide's observation (``guide_observation_key``, written by
+    :class:`~torchrl_safe.transforms.SafetyMapping`), runs the guide actor on it and writes
+    ``action``; under a random exploration type the action is sampled, else it is the mode.
+    Used to check a guide where the student trains (same starts and horizon).
+    """
+
+    def __init__(self, guide, guide_observation_key=GUIDE_OBSERVATION_KEY, action_key="action"):
+        super().__init__()
+        guide_in = list(guide.in_keys)
+        if len(guide_in) != 1:
+            raise ValueError(f"The guide reads {guide_in}: a guide must read one flat observation entry.")
+        self.guide = guide
+        self._guide_in_key = guide_in[0]
+        self.guide_observation_key = guide_observation_key
+        self.action_key = action_key
+        self.in_keys = [guide_observation_key]
+        self.out_keys = [action_key]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.guide_observation_key, None)
+        if obs is None:
+            raise KeyError(f"The guide's observation {self.guide_observation_key!r} is missing: add a "
+                           "SafetyMapping transform to the student env.")
+        out = self.guide(TensorDict({self._guide_in_key: obs}, batch_size=tensordict.batch_size))
+        tensordict.set(self.action_key, out.get(self.guide.out_keys[0] if self.action_key not in out.keys()
+                                                else self.action_key))
         return tensordict

@@ -10,7 +10,7 @@ from torchrl_safe.modules.networks import (
     build_state_action_critic,
     build_tanh_normal_actor,
 )
-from torchrl_safe.modules.policy_io import load_policy, register_policy_kind, save_policy
+from torchrl_safe.modules.policy_io import load_critic, load_policy, register_policy_kind, save_policy
 from torchrl_safe.modules.quantile_network import (
     CosineQuantileEmbedding,
     QuantileCostNetwork,
@@ -44,6 +44,7 @@ __all__ = [
     "cvar_fractions",
     "gaussian_cvar",
     "gaussian_cvar_coefficient",
+    "load_critic",
     "load_policy",
     "quantile_cvar",
     "register_policy_kind",
