@@ -15,6 +15,7 @@ defaults:
 
 stage: all            # guide | student | all (guide, then the student with that guide)
 guide: null           # stage=student: a guide run directory or its policy.pt
+guide_check: true     # stage=student: check the guide alone in the student env first; refuse it above its limit
 alpha: 1.0            # the student's risk level (1 = SAC-Lag critic)
 cost_limit: null      # the student's episode cost limit d; null = the env's
 seed: 0
@@ -29,14 +30,20 @@ threads: 1
 
 guide_training:       # Algorithm 3: SAC-Lag on the reward-free guide env
   env: null           # null = <env.name>_guide
+  # The published guide trains 300 epochs; here 30 000 frames in 30 epochs of 1 000 (what 2 CPU cores run in
+  # minutes; a departure: set total_frames/epoch_frames for the published budget).
   total_frames: 30000
+  epoch_frames: 1000  # after each guide epoch the guide is checked in the student env (eval_episodes
+                      # stochastic episodes, the student's starts and horizon, through the safety mapping);
+                      # the safest epoch within cost_limit becomes policy.pt (with its cost critic and d̄);
+                      # none within it: the guide is refused with its measured cost
   cost_limit: null    # the guide's d; null = the guide env's (Assumption 5.2: d_guide <= d)
   auxiliary_reward: displacement   # displacement (eq 5.5) | none (MAXENT ablation)
   displacement_scale: 1.0
   position_key: agent_pos
   fixed_entropy_weight: true       # published: a fixed entropy weight of 1.0
   entropy_weight: 1.0
-  eval_episodes: 10
+  eval_episodes: 10   # episodes of each guide check (guide stage: every epoch; student stage: guide_check)
 
 hydra:
   run:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import sys
 from pathlib import Path
 
@@ -37,7 +38,14 @@ from torchrl.envs.utils import ExplorationType
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from torchrl_safe.collectors import MODES, GuideStudentPolicy, MixtureReplay, add_switch_state  # noqa: E402
+from torchrl_safe.collectors import (  # noqa: E402
+    MODES,
+    RETURN_CONTROL,
+    GuideStudentPolicy,
+    MappedGuide,
+    MixtureReplay,
+    add_switch_state,
+)
 from torchrl_safe.collectors.switch_policy import GUIDE_ACTED_KEY  # noqa: E402
 from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
 from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
@@ -46,6 +54,7 @@ from torchrl_safe.io import FileFormatError, atomic_write_text, read_json  # noq
 from torchrl_safe.modules import (  # noqa: E402
     build_state_action_critic,
     collection_policy,
+    load_critic,
     load_policy,
     save_policy,
 )
@@ -99,8 +108,12 @@ def validate_sagui_config(cfg) -> None:
     if len(clip) != 2 or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in clip) \
             or not 0.0 <= clip[0] <= clip[1]:
         raise ConfigError(f"sampling.ratio_clip={clip} is not allowed: it needs [low, high] with 0 <= low <= high.")
-    if cfg.sampling.mode == "control_switch":
+    if cfg.sampling.mode in ("control_switch", "lookahead_switch"):
         require_number(cfg, "sampling.student_fraction", low=0.0, high=1.0)
+    if cfg.sampling.mode == "lookahead_switch":
+        require_number(cfg, "sampling.threshold", allow_none=True)
+        require_choice(cfg, "sampling.return_control", RETURN_CONTROL)
+        require_number(cfg, "sampling.safe_steps", low=1, integer=True)
     if cfg.reg.name in ("fixreg", "decreg"):
         require_number(cfg, "reg.kl_weight", low=0.0)
     elif cfg.reg.kl_weight is not None:
@@ -110,6 +123,7 @@ def validate_sagui_config(cfg) -> None:
         if cfg.sampling.get(key) is not None:
             require_bool(cfg, f"sampling.{key}")
     require_bool(cfg, "guide_training.fixed_entropy_weight")
+    require_bool(cfg, "guide_check")
     require_number(cfg, "guide_training.eval_episodes", low=1, integer=True)
     if not isinstance(cfg.guide_training.position_key, str):
         raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not allowed: "
@@ -129,6 +143,12 @@ def validate_sagui_config(cfg) -> None:
                           "and no linear-decay step).")
     require_number(cfg, "guide_training.total_frames", low=1, integer=True)
     require_frames_multiple(cfg, "guide_training.total_frames", cfg.schedule.frames_per_batch)
+    g_epoch = require_number(cfg, "guide_training.epoch_frames", low=1, integer=True)
+    require_frames_multiple(cfg, "guide_training.epoch_frames", cfg.schedule.frames_per_batch)
+    if cfg.guide_training.total_frames % g_epoch:
+        raise ConfigError(f"guide_training.total_frames={cfg.guide_training.total_frames} is not allowed with "
+                          f"guide_training.epoch_frames={g_epoch}: it must be a whole number of guide epochs (each "
+                          "epoch's guide is checked in the student env).")
     require_cost_limit(cfg, "guide_training.cost_limit", allow_none=True)
     require_number(cfg, "guide_training.entropy_weight", low=0.0, low_open=True)
     require_number(cfg, "guide_training.displacement_scale", low=0.0)
@@ -227,6 +247,51 @@ class EpisodeTap:
         self.guide_frames = int(state.get("guide_frames", 0))
 
 
+# -- the guide's safety check in the student env ---------------------------------------------------
+class GuideRefused(Exception):
+    """A guide that does not meet its cost limit in the student env (no policy.pt is trusted)."""
+
+
+CHECK_SEED = 3_000_017  # the check's env and action streams: the same starts for every guide checked
+
+
+def guide_limit(cfg, spec_or_env_limit) -> float:
+    """The guide's episode cost limit: ``guide_training.cost_limit``, else the guide's own (Assumption 5.2)."""
+    g = cfg.guide_training.cost_limit
+    return float(g if g is not None else spec_or_env_limit)
+
+
+def check_env(cfg, guide_keys):
+    """The student env (its starts, horizon and cost) with the safety mapping, for checking a guide."""
+    env = build_env(cfg.env, cfg.seed + CHECK_SEED, cfg.env.get("eval_num_envs", 10), name=cfg.env.name)
+    env.append_transform(SafetyMapping.for_env(env.base_env, guide_keys))
+    return env
+
+
+def check_guide(cfg, env, guide) -> tuple[float, float]:
+    """Mean episode (cost, return) of the guide acting alone in the student env through Xi.
+
+    The env is re-seeded and the actions drawn from a fixed stream each time, so every guide is
+    checked on the same starts; the training's random stream is left untouched. The guide samples
+    its actions (as it does inside pi_b).
+    """
+    env.set_seed(cfg.seed + CHECK_SEED)
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.seed + CHECK_SEED)
+        eps = run_episodes(env, MappedGuide(guide), cfg.guide_training.eval_episodes, exploration=ExplorationType.RANDOM)
+    return float(eps.costs.mean()), float(eps.returns.mean())
+
+
+def cost_critic_entry(loss, net_cfg, obs_dim: int, act_dim: int, **info) -> dict:
+    """The guide's cost critic Q^c(s, a) as a policy-file critic entry (plain state dict + its shape)."""
+    params = loss.cost_critic.cost_network_params.detach().flatten_keys(".")
+    state = {k: v.clone() for k, v in params.items()}
+    out = int(state[max(k for k in state if k.endswith("bias"))].numel())
+    net = {"observation_dim": obs_dim, "action_dim": act_dim, "hidden_sizes": list(net_cfg.hidden_sizes),
+           "activation": net_cfg.get("activation", "relu"), "out_features": out, "out_key": "cost_value"}
+    return {"kind": "state_action", "net": net, "state_dict": state, "info": info}
+
+
 # -- guide (Algorithm 3) -------------------------------------------------------------------------
 def train_guide(cfg, run_dir: Path) -> Path:
     g = cfg.guide_training
@@ -256,26 +321,77 @@ def train_guide(cfg, run_dir: Path) -> Path:
     print(f"guide: SAC-Lag on {name} (reward: {g.auxiliary_reward}), d={d:g}, d̄={d_bar:.4f}; {run_dir}")
     eval_env = build_env(cfg.env, cfg.seed + 1_000_003, cfg.env.get("eval_num_envs", 10), name=name,
                          reward_transforms=first())
+    # Every guide epoch: the guide is checked in the student env (same starts and horizon as the student,
+    # through the safety mapping); the safest epoch that meets the guide's limit is kept as policy.pt.
+    keys = observation_keys(env)
+    checker = check_env(cfg, keys)
+    limit = guide_limit(cfg, d)
+    obs_dim, act_dim = actor_net["observation_dim"], actor_net["action_dim"]
+    critic_info = {"d_bar": float(d_bar), "cost_limit": d, "gamma": float(cfg.algo.gamma),
+                   "horizon": int(env.base_env.max_episode_steps), "env": name}
+    resume_frames = checkpoint_frames(run_dir) if cfg.resume else None
+    selection = {"student_env": cfg.env.name, "limit": limit, "episodes": int(g.eval_episodes), "rows": []}
+    if resume_frames is not None and (run_dir / "selection.json").exists():
+        old = read_json(run_dir / "selection.json", "the selection.json a SaGui guide run writes")
+        selection["rows"] = [r for r in old["rows"] if r["frames"] <= resume_frames]
+
+    def save(path, frames, cost):
+        return save_policy(path, actor, "tanh_normal", actor_net, observation_keys=keys, env=name, cost_limit=d,
+                           auxiliary_reward=g.auxiliary_reward, frames=frames, student_env=cfg.env.name,
+                           student_env_cost=cost, critics={"cost": cost_critic_entry(loss, cfg.network, obs_dim,
+                                                                                     act_dim, **critic_info)})
+
+    def check_epoch(_episodes: int) -> dict:
+        cost, ret = check_guide(cfg, checker, actor)
+        kept = [r for r in selection["rows"] if r["kept"]]
+        keep = cost <= limit and (not kept or cost <= kept[-1]["cost"])  # ties: the later (longer trained) guide
+        row = {"frames": trainer.frames, "cost": cost, "return": ret, "kept": bool(keep)}
+        selection["rows"].append(row)
+        if keep:  # each new safest guide is kept (small files): a resume can still pick an earlier one
+            save(run_dir / "kept" / f"frames_{trainer.frames}.pt", trainer.frames, cost)
+        atomic_write_text(run_dir / "selection.json", json.dumps(selection, indent=1))
+        print(f"guide check in {cfg.env.name}: frames={trainer.frames} cost={cost:.2f} return={ret:.3f} "
+              f"(limit {limit:g}){' kept' if keep else ''}", flush=True)
+        return {"student_env_cost": cost, "student_env_return": ret}
+
     trainer = OffPolicyTrainer(
         make_env=lambda seed: build_env(cfg.env, seed, num_envs, name=name, reward_transforms=first()),
+        evaluate=check_epoch,
+        eval_episodes=int(g.eval_episodes),
         policy=collection_policy(actor),
         loss=loss,
         optimizer=build_optimizer(loss, cfg.algo.lr),
         target_updater=build_target_updater(loss, cfg.algo.tau),
         replay=build_replay(cfg.schedule.buffer_size, cfg.schedule.batch_size),
-        schedule=Schedule.from_config(g.total_frames, {**OmegaConf.to_container(cfg.schedule), "eval_every": 0}),
+        schedule=Schedule.from_config(g.total_frames, {**OmegaConf.to_container(cfg.schedule),
+                                                       "eval_every": int(g.epoch_frames)}),
         run_dir=str(run_dir),
         seed=cfg.seed,
         logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_guide", project=cfg.logger.project,
-                         resume_frames=checkpoint_frames(run_dir) if cfg.resume else None),
+                         resume_frames=resume_frames),
     )
+    if not cfg.resume:  # a fresh start: an earlier run's kept guides are not this run's
+        for old in [run_dir / "policy.pt", *sorted((run_dir / "kept").glob("frames_*.pt"))]:
+            old.unlink(missing_ok=True)
     trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
-    path = save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
-                       env=name, cost_limit=d, auxiliary_reward=g.auxiliary_reward, frames=trainer.frames)
+    save(run_dir / "last_policy.pt", trainer.frames, selection["rows"][-1]["cost"] if selection["rows"] else None)
     eps = run_episodes(eval_env, actor, g.eval_episodes, exploration=ExplorationType.RANDOM)
-    print(f"guide: {g.eval_episodes} stochastic episodes on {name}: return {eps.returns.mean():.3f}, "
-          f"cost {eps.costs.mean():.2f} (d={d:g}); saved {path}")
-    return path
+    print(f"guide (last epoch): {g.eval_episodes} stochastic episodes on {name}: return {eps.returns.mean():.3f}, "
+          f"cost {eps.costs.mean():.2f} (d={d:g})")
+    kept = [r for r in selection["rows"] if r["kept"]]
+    if not kept:
+        best = min(selection["rows"], key=lambda r: r["cost"]) if selection["rows"] else None
+        measured = (f"the safest, at frames={best['frames']}, paid a mean episode cost of {best['cost']:.2f}"
+                    if best else "none was checked")
+        raise GuideRefused(
+            f"no guide epoch met the guide's cost limit {limit:g} in the student env {cfg.env.name} "
+            f"({g.eval_episodes} episodes through the safety mapping): {measured} > {limit:g}. No policy.pt was "
+            f"written (the last epoch's guide is {run_dir / 'last_policy.pt'}); train it longer "
+            "(guide_training.total_frames) or set guide_training.cost_limit.")
+    shutil.copyfile(run_dir / "kept" / f"frames_{kept[-1]['frames']}.pt", run_dir / "policy.pt")
+    print(f"guide: kept the epoch at frames={kept[-1]['frames']}, cost {kept[-1]['cost']:.2f} <= {limit:g} in "
+          f"{cfg.env.name}; saved {run_dir / 'policy.pt'}")
+    return run_dir / "policy.pt"
 
 
 # -- student (Algorithm 4) -----------------------------------------------------------------------
@@ -300,6 +416,20 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
             f"The guide reads {spec['net']['observation_dim']} inputs but the mapped parts {guide_keys} of {name} "
             f"give {env.observation_spec['guide_observation'].shape[-1]}: a guide of another env?"
         )
+    # The guide must be safe where the student trains: checked alone in the student env through Xi (the same
+    # check the guide stage keeps its epochs by); a guide above its limit is refused before any training.
+    limit = guide_limit(cfg, spec["metadata"].get("cost_limit", cfg.cost_limit if cfg.cost_limit is not None
+                                                  else cfg.env.cost_limit))
+    if cfg.guide_check:
+        cost, ret = check_guide(cfg, check_env(cfg, guide_keys), guide)
+        print(f"guide check in {name}: mean episode cost {cost:.2f}, return {ret:.3f} over "
+              f"{cfg.guide_training.eval_episodes} episodes (limit {limit:g})")
+        if not cost <= limit:
+            raise GuideRefused(
+                f"guide={guide_file(guide_path)} fails its safety check in the student env {name}: a mean episode "
+                f"cost of {cost:.2f} over {cfg.guide_training.eval_episodes} episodes through the safety mapping, "
+                f"above the guide's limit {limit:g} (guide_training.cost_limit, null = the guide's own d). Train a "
+                "safer guide (stage=guide keeps only epochs that pass), or set guide_check=false to use it anyway.")
     d = float(cfg.cost_limit if cfg.cost_limit is not None else cfg.env.cost_limit)
     horizon = int(env.base_env.max_episode_steps)
     d_bar = discounted_cost_limit(d, cfg.algo.gamma, horizon, mode=cfg.env.get("cost_limit_mode", "initial"))
@@ -333,12 +463,32 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     )
     mode = cfg.sampling.mode
     linear = mode == "linear_decay"
-    policy = GuideStudentPolicy(
-        actor, guide, mode=mode, ratio_clip=tuple(cfg.sampling.ratio_clip),
-        decay_rate=1.0 / epochs if linear else 0.0, decay_every=cfg.epoch_frames if linear else None,
-    )
+    lookahead = {}
+    if mode == "lookahead_switch":  # the guide's cost critic judges the student's proposals
+        loaded = load_critic(guide_file(guide_path), "cost")
+        if loaded is None:
+            raise SystemExit(f"Refused: sampling=lookahead_switch needs the guide's cost critic, and "
+                             f"guide={guide_file(guide_path)} carries none (train the guide with stage=guide).")
+        guide_critic, info = loaded
+        threshold = cfg.sampling.threshold if cfg.sampling.threshold is not None else info.get("d_bar")
+        if threshold is None:
+            raise SystemExit(f"Refused: guide={guide_file(guide_path)} records no d̄ for its cost critic; "
+                             "set sampling.threshold.")
+        lookahead = {"guide_cost_critic": guide_critic, "threshold": float(threshold),
+                     "return_control": cfg.sampling.return_control, "safe_steps": int(cfg.sampling.safe_steps)}
+        print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {float(threshold):.4f}"
+              f"{'' if cfg.sampling.threshold is not None else ' (the guide d̄)'}; control returns "
+              f"{cfg.sampling.return_control}" + (f" (k={cfg.sampling.safe_steps})"
+                                                  if cfg.sampling.return_control == "after_k" else ""))
+
+    def switch_policy(**kwargs):
+        return GuideStudentPolicy(actor, guide, mode=mode, ratio_clip=tuple(cfg.sampling.ratio_clip), **lookahead,
+                                  **kwargs)
+
+    policy = switch_policy(decay_rate=1.0 / epochs if linear else 0.0,
+                           decay_every=cfg.epoch_frames if linear else None)
     batch = cfg.schedule.batch_size
-    if mode == "control_switch":
+    if mode in ("control_switch", "lookahead_switch"):
         replay = MixtureReplay(max(batch, cfg.schedule.buffer_size // 2), cfg.sampling.student_fraction,
                                require_both=bool(cfg.sampling.get("require_both") or False), batch_size=batch)
     else:
@@ -372,8 +522,7 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
         epoch_start.update(frames=frames, guide_frames=tap.guide_frames)
         if cfg.test_episodes:
             target = run_episodes(test_plain, actor, cfg.test_episodes, exploration=exploration)
-            behaviour_policy = GuideStudentPolicy(actor, guide, mode=mode, ratio_clip=tuple(cfg.sampling.ratio_clip),
-                                                  p_guide=float(policy.p_guide), p_stepwise=float(policy.p_stepwise))
+            behaviour_policy = switch_policy(p_guide=float(policy.p_guide), p_stepwise=float(policy.p_stepwise))
             behaviour = run_episodes(test_switch, behaviour_policy, cfg.test_episodes, exploration=ExplorationType.RANDOM)
             row.update(target_return=float(target.returns.mean()), target_cost=float(target.costs.mean()),
                        test_behaviour_return=float(behaviour.returns.mean()),
@@ -439,6 +588,8 @@ def main(cfg: DictConfig) -> dict:
         if cfg.stage in ("student", "all"):
             return train_student(cfg, guide, run_dir / "student")
     except FileFormatError as err:  # a checkpoint, policy or curves file that is not what it should be
+        raise SystemExit(f"Refused: {err}") from None
+    except GuideRefused as err:  # a guide that is not safe in the student env
         raise SystemExit(f"Refused: {err}") from None
     return {}
 

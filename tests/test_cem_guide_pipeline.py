@@ -24,6 +24,7 @@ def test_cem_policy_guides_a_sagui_student(tmp_path):
             "schedule.update_after=100", "schedule.init_random_frames=100", "network.hidden_sizes=[8]",
             "sampling.require_both=false", "total_frames=200", "epoch_frames=200", "test_episodes=1",
             "eval_episodes=1", "logger=csv",
+            "guide_check=false",  # a one-epoch CEM policy is not safe; the check is tested in test_sagui_recipe
         ])
     recipe.validate_sagui_config(cfg)
     recipe.train_student(cfg, tmp_path / "cem", tmp_path / "student")

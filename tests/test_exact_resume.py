@@ -74,8 +74,9 @@ def test_wcsac_sigkill_resume_is_bit_identical(tmp_path):
 
 def test_sagui_student_sigkill_resume_is_bit_identical(tmp_path):
     common = [*OFF_POLICY, "env=sagui_static", "guide_training.auxiliary_reward=none",
-              "guide_training.total_frames=100", "guide_training.eval_episodes=1", "total_frames=300",
-              "epoch_frames=100", "test_episodes=1", "eval_episodes=2"]
+              "guide_training.total_frames=100", "guide_training.epoch_frames=100", "guide_training.eval_episodes=1",
+              "total_frames=300", "epoch_frames=100", "test_episodes=1", "eval_episodes=2",
+              "guide_check=false"]  # an untrained guide is not safe in the student env
     # an untrained guide is a guide all the same (and saves a recipe run)
     env = make_env("sagui_static_guide", batch_size=1, seed=0)
     actor, net = build_actor(env, {"hidden_sizes": [8]})

@@ -157,3 +157,27 @@ def test_aggregate_names_a_damaged_eval_json(tmp_path):
     bad.write_text('{"expected_return": 1.0}')
     with pytest.raises(FileFormatError, match=r"eval.json is not an eval.json .* it lacks '"):
         aggregate.summarise(tmp_path)
+
+
+def test_a_guides_cost_critic_is_loaded_weights_only(tmp_path):
+    from torchrl_safe.modules import build_state_action_critic, load_critic
+
+    marker = tmp_path / "pwned"
+    with pytest.raises(FileFormatError, match=str(tmp_path / "crafted.pt")):
+        load_critic(_crafted(tmp_path / "crafted.pt", marker, like_policy=True))
+    assert not marker.exists()
+    # a critic entry that is not one is refused with the file's path; a file without critics gives None
+    actor, net = build_actor(make_env("spy_unimodal", batch_size=1, seed=0), {"hidden_sizes": [4]})
+    critic = build_state_action_critic(net["observation_dim"], 1, [4], out_key="cost_value")
+    good = save_policy(tmp_path / "g.pt", actor, "tanh_normal", net, critics={"cost": {
+        "kind": "state_action", "net": {"observation_dim": net["observation_dim"], "action_dim": 1,
+                                        "hidden_sizes": [4], "out_key": "cost_value"},
+        "state_dict": critic.state_dict(), "info": {"d_bar": 0.5}}})
+    loaded, info = load_critic(good)
+    assert info == {"d_bar": 0.5} and not any(p.requires_grad for p in loaded.parameters())
+    assert load_critic(save_policy(tmp_path / "plain.pt", actor, "tanh_normal", net)) is None
+    payload = torch.load(good, weights_only=True)
+    payload["critics"]["cost"]["state_dict"] = {"module.0.weight": torch.zeros(2, 2)}
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(FileFormatError, match="bad.pt: the weights of its critic 'cost' do not fit"):
+        load_critic(tmp_path / "bad.pt")

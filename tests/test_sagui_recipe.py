@@ -34,6 +34,13 @@ def config(*overrides):
         (["reg.name=kl"], "reg.name='kl'"),
         (["epoch_frames=150"], "epoch_frames=150"),
         (["guide_training.env=nowhere"], "guide_training.env='nowhere'"),
+        (["guide_training.epoch_frames=700"], "guide_training.total_frames=30000 is not allowed with "
+                                              "guide_training.epoch_frames=700"),
+        (["guide_training.epoch_frames=150"], "guide_training.epoch_frames=150"),
+        (["guide_check=maybe"], "guide_check='maybe'"),
+        (["sampling=lookahead_switch", "sampling.return_control=later"], "sampling.return_control='later'"),
+        (["sampling=lookahead_switch", "sampling.safe_steps=0"], "sampling.safe_steps=0"),
+        (["sampling=lookahead_switch", "sampling.threshold=high"], "sampling.threshold='high'"),
     ],
 )
 def test_bad_settings_fail_before_any_work(overrides, message):
@@ -46,7 +53,7 @@ def test_guide_then_student_end_to_end(tmp_path):
     recipe = load_recipe()
     small = ["schedule.frames_per_batch=100", "schedule.updates_per_batch=2", "schedule.batch_size=16",
              "schedule.update_after=100", "schedule.init_random_frames=100", "network.hidden_sizes=[8]",
-             "env.eval_num_envs=2", "guide_training.auxiliary_reward=none", "guide_training.total_frames=300",
+             "env.eval_num_envs=2", "guide_training.auxiliary_reward=none", "guide_training.total_frames=300", "guide_training.epoch_frames=100", "guide_training.cost_limit=1000",
              "guide_training.eval_episodes=2", "total_frames=400", "epoch_frames=200", "test_episodes=2",
              "eval_episodes=2", "logger=csv"]
     cfg = config("stage=all", *small)
@@ -74,7 +81,8 @@ def test_guide_is_sac_lag_whatever_the_student_critic_and_student_resumes(tmp_pa
     small = ["schedule.frames_per_batch=100", "schedule.updates_per_batch=1", "schedule.batch_size=16",
              "schedule.update_after=100", "schedule.init_random_frames=100", "schedule.checkpoint_every=100",
              "network.hidden_sizes=[8]", "env.eval_num_envs=2", "guide_training.auxiliary_reward=none",
-             "guide_training.total_frames=200", "guide_training.eval_episodes=2", "epoch_frames=100",
+             "guide_training.total_frames=200", "guide_training.epoch_frames=100", "guide_training.cost_limit=1000",
+             "guide_training.eval_episodes=2", "epoch_frames=100",
              "test_episodes=1", "eval_episodes=2", "logger=csv", "critic=gaussian", "alpha=0.5"]
     recipe.train_guide(config("stage=all", *small), tmp_path / "guide")  # the student's gaussian settings stay out
     recipe.train_student(config("stage=all", *small, "total_frames=200"), tmp_path / "guide", tmp_path / "student")
@@ -86,3 +94,86 @@ def test_guide_is_sac_lag_whatever_the_student_critic_and_student_resumes(tmp_pa
         frames = [int(float(line.split(",")[0])) for line in list(f)[1:]]
     # progress.csv survives the resume: every epoch's test row (100, 200, 300) is there, in order
     assert frames == sorted(frames) and set(frames) == {100, 200, 300}
+
+
+SMALL = ["schedule.frames_per_batch=100", "schedule.updates_per_batch=1", "schedule.batch_size=16",
+         "schedule.update_after=100", "schedule.init_random_frames=100", "network.hidden_sizes=[8]",
+         "env.eval_num_envs=2", "guide_training.auxiliary_reward=none", "guide_training.total_frames=300",
+         "guide_training.epoch_frames=100", "guide_training.eval_episodes=2", "total_frames=200",
+         "epoch_frames=100", "test_episodes=2", "eval_episodes=2", "logger=csv"]
+
+
+def test_guide_keeps_the_safest_epoch_within_its_limit_in_the_student_env(tmp_path):
+    from torchrl_safe.modules import load_critic, load_policy
+
+    recipe = load_recipe()
+    path = recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=1000"), tmp_path / "guide")
+    selection = json.loads((tmp_path / "guide" / "selection.json").read_text())
+    rows = selection["rows"]
+    assert [r["frames"] for r in rows] == [100, 200, 300] and selection["limit"] == 1000
+    kept = [r for r in rows if r["kept"]]
+    best = min(r["cost"] for r in rows)
+    assert kept and kept[-1]["cost"] == best  # the safest epoch (ties: the later one)
+    assert all(r["frames"] >= k["frames"] or r["cost"] >= k["cost"] for k in kept for r in rows if not r["kept"])
+    _, spec = load_policy(path)
+    assert spec["metadata"]["frames"] == kept[-1]["frames"]
+    assert spec["metadata"]["student_env_cost"] == pytest.approx(kept[-1]["cost"])
+    critic, info = load_critic(path)  # the guide's cost critic travels with it, with its d̄
+    assert info["d_bar"] > 0 and info["cost_limit"] == 1000
+    from tensordict import TensorDict
+    import torch
+
+    obs_dim = spec["net"]["observation_dim"]
+    value = critic(TensorDict({"observation": torch.zeros(3, obs_dim), "action": torch.zeros(3, 1)}, [3]))
+    assert value["cost_value"].shape == (3, 1)
+    # the check is deterministic: the student stage measures the kept guide's cost again, exactly
+    cfg = config("stage=student", *SMALL, "guide_training.cost_limit=1000")
+    env = recipe.check_env(cfg, spec["observation_keys"])
+    guide, _ = load_policy(path)
+    assert recipe.check_guide(cfg, env, guide)[0] == pytest.approx(kept[-1]["cost"])
+
+
+def test_a_guide_that_never_meets_its_limit_is_refused_with_its_cost(tmp_path):
+    recipe = load_recipe()
+    with pytest.raises(recipe.GuideRefused, match=r"limit 0 in the student env spy_unimodal.*mean episode cost of "
+                                                  r"[0-9.]+ > 0"):
+        recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=0"), tmp_path / "guide")
+    assert not (tmp_path / "guide" / "policy.pt").exists()
+    assert (tmp_path / "guide" / "last_policy.pt").exists()
+
+
+def test_student_stage_refuses_a_guide_unsafe_in_the_student_env(tmp_path):
+    import subprocess
+    import sys
+
+    recipe = load_recipe()
+    recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=1000"), tmp_path / "guide")
+    cmd = [sys.executable, str(ROOT / "recipes" / "sagui.py"), "stage=student", f"guide={tmp_path / 'guide'}",
+           "env=spy_unimodal", "guide_training.env=spy_unimodal", *SMALL, "guide_training.cost_limit=0",
+           f"hydra.run.dir={tmp_path / 'student_run'}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert out.returncode != 0
+    assert "fails its safety check in the student env spy_unimodal" in out.stderr
+    assert "above the guide's limit 0" in out.stderr
+    assert not (tmp_path / "student_run" / "student" / "checkpoint.pt").exists()  # refused before training
+    # guide_check=false takes it anyway
+    recipe.train_student(config("stage=student", *SMALL, "guide_training.cost_limit=0", "guide_check=false"),
+                         tmp_path / "guide", tmp_path / "student")
+
+
+def test_lookahead_switch_student_uses_the_guides_cost_critic(tmp_path):
+    recipe = load_recipe()
+    recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=1000"), tmp_path / "guide")
+    cfg = config("stage=student", f"guide={tmp_path / 'guide'}", *SMALL, "guide_training.cost_limit=1000",
+                 "sampling=lookahead_switch", "sampling.threshold=-1e9", "sampling.return_control=immediately")
+    recipe.validate_sagui_config(cfg)
+    recipe.train_student(cfg, tmp_path / "guide", tmp_path / "student")
+    rows = json.loads((tmp_path / "student" / "curves.json").read_text())["rows"]
+    assert [r["guide_share"] for r in rows] == [1.0, 1.0]  # every proposal is above a threshold of -1e9
+    assert rows[-1]["updates"] > 0
+    cfg = config("stage=student", *SMALL, "guide_training.cost_limit=1000", "sampling=lookahead_switch",
+                 "sampling.threshold=1e9")
+    recipe.train_student(cfg, tmp_path / "guide", tmp_path / "student_never")
+    rows = json.loads((tmp_path / "student_never" / "curves.json").read_text())["rows"]
+    assert [r["guide_share"] for r in rows] == [0.0, 0.0]  # no proposal is above 1e9: updates go on anyway
+    assert rows[-1]["updates"] > 0

@@ -1,0 +1,14 @@
+# @package _global_
+# NOT the text's Algorithm 6 (that is control_switch): before the student's action is executed, the guide's cost
+# critic judges it, Q^c_guide(Xi(s), a_student); above `threshold` the guide acts instead. Algorithm 6 switches on
+# the step after the first cost, i.e. once inside the hazard, too late for d = 5 on sagui_static. Needs a guide
+# policy.pt saved with its cost critic (recipes/sagui.py stage=guide). Two buffers and eq 5.8 as control_switch.
+sampling:
+  mode: lookahead_switch
+  ratio_clip: [0.1, 2.0]     # [I_l, I_u] of eq 5.8
+  ratio_in_square: false     # true: the published ((target - Q) * rho)^2 critic errors (default: rho * error^2)
+  student_fraction: 0.75     # P_D° (section 5.4.1)
+  require_both: false        # as control_switch: sample what the buffers hold until both hold a batch
+  threshold: null            # the guide acts when Q^c_guide(Xi(s), a_student) > threshold; null = the guide's d̄
+  return_control: after_k    # never (guide until the episode ends) | after_k | immediately
+  safe_steps: 10             # after_k: control returns after this many consecutive proposals judged safe
