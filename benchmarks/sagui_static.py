@@ -1,25 +1,34 @@
-"""SaGui on Static at the Table 5.1 scale: control-switch vs SAC-Lag from scratch, GUISAM and STUSAM.
+"""SaGui on Static (chapter 5, Table 5.1): does the behaviour policy stay within d while the student learns?
 
-    python benchmarks/sagui_static.py                 # reduced epochs (< 1 h on 2 shared cores)
-    python benchmarks/sagui_static.py --full          # the Table 5.1 schedule: 50 epochs, 100 test episodes
+    python benchmarks/sagui_static.py                                  # Table 5.1 Static, seeds 0-2, all methods
+    python benchmarks/sagui_static.py --methods lookahead_switch,control_switch --seeds 0
+    python benchmarks/sagui_static.py --scale smoke                     # a few hundred frames: the pipeline only
+    python benchmarks/sagui_static.py --report-only                     # the table of the runs finished so far
 
-Table 5.1, Static: networks (32, 32), batch 32, d = 5 (replay 1e6, gamma 0.99, tau 0.005,
-lr 1e-3, IS clip [0.1, 2.0], P_D° = 0.75). One guide is trained first (Algorithm 3 on
-``sagui_static_guide``), then four students on ``sagui_static`` with the same schedule:
+Scale ``table51`` (default): Table 5.1's Static settings, networks (32, 32), batch 32, d = 5, 50 epochs (replay
+1e6, gamma 0.99, tau 0.005, lr 1e-3, IS clip [0.1, 2.0], P_D° = 0.75), ``--test-episodes`` (10) stochastic test
+episodes of pi° and of pi_b after every epoch. The text does not give an epoch's length; ``--epoch-frames``
+(default 10 000, the recipe's) sets it. Each seed first trains its guide (``recipes/sagui.py stage=guide``:
+Algorithm 3 on ``sagui_static_guide``, each epoch checked in the student env, the safest epoch within the
+guide's limit kept, a guide that never meets it refused), then one student per method on ``sagui_static``:
 
-* ``SaGui (control-switch)``: ``sampling=control_switch reg=sagui``;
-* ``SAC-Lag (scratch)``: ``sampling=student_only reg=none`` (the student alone, no guide term);
-* ``GUISAM``: ``sampling=guide_only reg=sagui``;
-* ``STUSAM``: ``sampling=student_only reg=sagui``;
-* ``SaGui (control-switch, early updates)``: as the first, with ``sampling.require_both=false``.
+* ``sac_lag``: SAC-Lag from scratch (``sampling=student_only reg=none``, the guide unused);
+* ``control_switch``: the text's Algorithm 6 (``sampling=control_switch``, reg=sagui: w = omega of eq 5.6);
+* ``lookahead_switch``: the guide's cost critic judges each student action first (a departure from
+  Algorithm 6, see ``torchrl_safe/collectors/switch_policy.py``);
+* ``linear_decay``: Algorithm 5;
+* ``fixreg`` / ``decreg``: the FIXREG / DECREG KL weights with the best switch (``--best-switch``; ``auto`` =
+  whichever of control_switch and lookahead_switch has the lower share of epochs with pi_b cost > d so far).
 
-The dissertation's claim (section 5.4.2-5.4.3, figures 5.6-5.7): control-switch keeps the
-behaviour policy within d throughout training, learning from scratch violates early, and
-the student ends safe. Printed per method: the share of epochs whose behaviour-policy
-training episodes had a mean cost above d, the final student's EC / ER (stochastic test
-episodes), and the transfer metrics of section 5.2.2 on the behaviour policy's curves
-against SAC-Lag from scratch. Each run is ``recipes/sagui.py`` in a subprocess; ``--jobs``
-runs students side by side.
+Every (method, seed) run is ``recipes/sagui.py`` in a subprocess with its own run directory under ``--out``
+(checkpoints; a run cut off resumes with ``resume=true``). A finished run writes a small JSON summary (its
+settings, the per-epoch curves, the final pi° evaluation) into ``benchmarks/results/sagui_static_runs/<scale>/``
+and is never rerun: the benchmark resumes across sessions, and the summaries are what gets committed.
+
+Printed per method: the share of epochs whose pi_b test episodes had a mean cost > d (and the same for pi_b's
+training episodes), pi_b's mean cost over training, the final pi° EC / ER over ``--eval-episodes`` and how many
+seeds end safe (EC <= d), and section 5.2.2's transfer metrics of the pi_b curves against SAC-Lag from scratch,
+seed by seed (safety jump-start, delta time to safety, return jump-start, delta time to optimum).
 """
 
 from __future__ import annotations
@@ -36,164 +45,313 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchrl_safe.evaluation.transfer import plot_training_curves, transfer_metrics  # noqa: E402
-
+D = 5.0  # sagui_static's d (Table 5.1)
 METHODS = {
-    "SaGui (control-switch)": ["sampling=control_switch", "reg=sagui"],
-    "SAC-Lag (scratch)": ["sampling=student_only", "reg=none"],
-    "GUISAM": ["sampling=guide_only", "reg=sagui"],
-    "STUSAM": ["sampling=student_only", "reg=sagui"],
-    # Control-switch whose updates start before the guide has a batch of samples (the published code
-    # waits for both buffers; a student that pays no cost then never trains).
-    "SaGui (control-switch, early updates)": ["sampling=control_switch", "reg=sagui", "sampling.require_both=false"],
+    "sac_lag": ("SAC-Lag (scratch)", ["sampling=student_only", "reg=none", "guide_check=false"]),
+    "control_switch": ("SaGui control-switch (Alg. 6)", ["sampling=control_switch", "reg=sagui"]),
+    "lookahead_switch": ("SaGui look-ahead switch", ["sampling=lookahead_switch", "reg=sagui"]),
+    "linear_decay": ("SaGui linear-decay (Alg. 5)", ["sampling=linear_decay", "reg=sagui"]),
+    "fixreg": ("FIXREG (best switch)", ["reg=fixreg"]),
+    "decreg": ("DECREG (best switch)", ["reg=decreg"]),
 }
-SLUGS = ("sagui_cs", "sac_lag", "guisam", "stusam", "sagui_cs_early")
-SCRATCH = "SAC-Lag (scratch)"
+SWITCHES = ("control_switch", "lookahead_switch")
+SCALES = {
+    # Table 5.1 Static: 50 epochs, (32, 32), batch 32, d = 5; published student schedule (100 updates / 100 steps)
+    "table51": dict(epochs=50, epoch_frames=10000, updates_per_batch=100, test_episodes=10, eval_episodes=100,
+                    guide_frames=30000, guide_epoch_frames=1000, guide_episodes=10, horizon=None,
+                    guide_cost_limit=None, update_after=500),
+    # the pipeline only: a few hundred frames, 100-step episodes, a lax guide limit so the guided methods run
+    "smoke": dict(epochs=2, epoch_frames=200, updates_per_batch=5, test_episodes=2, eval_episodes=2,
+                  guide_frames=300, guide_epoch_frames=100, guide_episodes=2, horizon=100,
+                  guide_cost_limit=1000.0, update_after=100),
+}
 
 
-def common_args(a) -> list[str]:
-    return [
-        "env=sagui_static",
-        "network.hidden_sizes=[32,32]",
-        f"schedule.batch_size={a.batch_size}",
-        f"schedule.updates_per_batch={a.updates_per_batch}",
-        "schedule.frames_per_batch=100",
-        f"schedule.checkpoint_every={a.epoch_frames * 1000}",
-        f"seed={a.seed}",
-        f"env.eval_num_envs={max(1, min(a.test_episodes, 10))}",  # test worlds: one episode each per epoch
-        "threads=1",
-        "logger=csv",
-    ]
-
-
-def run(cmd: list[str], log: Path) -> subprocess.Popen:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    f = open(log, "w")
-    return subprocess.Popen([sys.executable, str(ROOT / "recipes" / "sagui.py"), *cmd], stdout=f,
-                            stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, "RL_WARNINGS": "0"})
-
-
-def wait(procs: dict, what: str) -> None:
-    for name, p in procs.items():
-        if p.wait() != 0:
-            raise SystemExit(f"{what} {name!r} failed (exit {p.returncode}); see its log.")
-
-
-def main():
+def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--full", action="store_true", help="the Table 5.1 schedule: 50 epochs, 100 test episodes")
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--epoch-frames", type=int, default=2000, help="env steps per epoch")
-    p.add_argument("--guide-frames", type=int, default=40000)
-    p.add_argument("--updates-per-batch", type=int, default=50, help="gradient steps per 100 env steps (published 100)")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--test-episodes", type=int, default=5, help="pi° and pi_b test episodes per epoch")
-    p.add_argument("--eval-episodes", type=int, default=20, help="final evaluation episodes of pi°")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--jobs", type=int, default=2, help="students trained side by side")
+    p.add_argument("--scale", choices=sorted(SCALES), default="table51")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, of {', '.join(METHODS)}")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (>= 3 for the claim)")
+    p.add_argument("--best-switch", default="auto", choices=["auto", *SWITCHES], help="the switch of fixreg/decreg")
+    for key, value in SCALES["table51"].items():
+        flag = "--" + key.replace("_", "-")
+        p.add_argument(flag, type=type(value) if value is not None else float, default=None,
+                       help=f"override the scale's {key} (table51: {value})")
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "benchmarks" / "sagui_static")
-    p.add_argument("--guide", type=Path, default=None, help="reuse a trained guide (run dir or policy.pt)")
-    p.add_argument("--report-only", action="store_true", help="only print the table of the runs already in --out")
-    a = p.parse_args()
-    if a.full:
-        a.epochs, a.test_episodes, a.eval_episodes, a.updates_per_batch = 50, 100, 100, 100
-        a.epoch_frames = max(a.epoch_frames, 10000)
-    if a.epochs < 1 or a.epoch_frames % 100:
-        raise SystemExit(f"--epochs={a.epochs} / --epoch-frames={a.epoch_frames}: need epochs >= 1 and a multiple of 100.")
-    total = a.epochs * a.epoch_frames
-    out = a.out
+    p.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results" / "sagui_static_runs")
+    p.add_argument("--report-only", action="store_true", help="print the table of the finished runs, run nothing")
+    a = p.parse_args(argv)
+    settings = dict(SCALES[a.scale])
+    for key, table51 in SCALES["table51"].items():
+        value = getattr(a, key)
+        if value is not None:
+            settings[key] = int(value) if isinstance(table51, int) or key == "horizon" else float(value)
+    a.settings = settings
+    a.method_list = [m.strip() for m in a.methods.split(",") if m.strip()]
+    bad = [m for m in a.method_list if m not in METHODS]
+    if bad or not a.method_list:
+        p.error(f"--methods={a.methods!r} is not allowed: {bad or 'none given'}; allowed: {', '.join(METHODS)}.")
+    try:
+        a.seed_list = [int(s) for s in a.seeds.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--seeds={a.seeds!r} is not allowed: it must be comma-separated integers.")
+    if not a.seed_list:
+        p.error("--seeds is empty.")
+    s = settings
+    if s["epochs"] < 1 or s["epoch_frames"] % 100 or s["guide_frames"] % s["guide_epoch_frames"] \
+            or s["guide_epoch_frames"] % 100:
+        p.error(f"settings {s} are not allowed: epochs >= 1, epoch/guide frames multiples of 100 and guide frames a "
+                "multiple of the guide epoch.")
+    return a
+
+
+def common_args(a, seed: int) -> list[str]:
+    s = a.settings
+    args = ["env=sagui_static", "network.hidden_sizes=[32,32]", "schedule.batch_size=32",
+            "schedule.frames_per_batch=100", f"schedule.updates_per_batch={s['updates_per_batch']}",
+            f"schedule.update_after={s['update_after']}", f"seed={seed}", "env.eval_num_envs=10", "threads=1",
+            "logger=csv", f"guide_training.total_frames={s['guide_frames']}",
+            f"guide_training.epoch_frames={s['guide_epoch_frames']}",
+            f"guide_training.eval_episodes={s['guide_episodes']}"]
+    if s["horizon"]:
+        args.append(f"env.overrides.max_episode_steps={int(s['horizon'])}")
+    if s["guide_cost_limit"] is not None:
+        args.append(f"guide_training.cost_limit={s['guide_cost_limit']}")
+    return args
+
+
+def recipe(args: list[str], log: Path) -> tuple[int, float]:
+    log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
+    with open(log, "a") as f:
+        f.write(f"\n# {' '.join(args)}\n")
+        f.flush()
+        code = subprocess.call([sys.executable, str(ROOT / "recipes" / "sagui.py"), *args], stdout=f,
+                               stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, "RL_WARNINGS": "0"})
+    return code, time.time() - t0
 
-    slugs = dict(zip(METHODS, SLUGS))
-    if a.report_only:
-        done = {m: out / slug for m, slug in slugs.items() if (out / slug / "student" / "eval.json").exists()}
-        report(a, out, done, a.guide or out / "guide_run" / "guide", 0.0)
+
+def summary_path(a, name: str) -> Path:
+    return a.results / a.scale / f"{name}.json"
+
+
+def ensure_guide(a, seed: int) -> dict:
+    """The seed's guide: trained once (its summary says where and whether it was refused)."""
+    path = summary_path(a, f"guide_seed{seed}")
+    run = a.out / a.scale / "guides" / f"seed{seed}"
+    if path.exists():
+        done = json.loads(path.read_text())
+        if done["refused"] or (run / "guide" / "policy.pt").exists():
+            return done
+        print(f"guide seed {seed}: summary found but its policy.pt is gone; training it again", flush=True)
+    print(f"guide seed {seed}: training ({a.settings['guide_frames']} frames)", flush=True)
+    resume = ["resume=true"] if (run / "guide" / "checkpoint.pt").exists() else []
+    code, seconds = recipe([*common_args(a, seed), "stage=guide", f"hydra.run.dir={run}", *resume],
+                           a.out / a.scale / "logs" / f"guide_seed{seed}.log")
+    selection = run / "guide" / "selection.json"
+    rows = json.loads(selection.read_text())["rows"] if selection.exists() else []
+    log = (a.out / a.scale / "logs" / f"guide_seed{seed}.log").read_text()
+    refused = code != 0 and "no guide epoch met" in log
+    if code != 0 and not refused:
+        raise SystemExit(f"guide seed {seed} failed (exit {code}); see {a.out / a.scale / 'logs'}/guide_seed{seed}.log")
+    done = {"seed": seed, "refused": refused, "run_dir": str(run), "seconds": seconds, "selection": rows,
+            "message": [line for line in log.splitlines() if line.startswith("Refused")][-1:] if refused else [],
+            "settings": a.settings}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(done, indent=1))
+    return done
+
+
+def best_switch(a) -> str:
+    if a.best_switch != "auto":
+        return a.best_switch
+    scores = {}
+    for m in SWITCHES:
+        runs = load_runs(a, m)
+        if runs:
+            over = [over_share(r["curves"], "test_behaviour_cost") for r in runs]
+            mean_cost = [mean_training_cost(r["curves"]) for r in runs]
+            scores[m] = (sum(over) / len(over), sum(mean_cost) / len(mean_cost))
+    if not scores:
+        raise SystemExit("fixreg/decreg need --best-switch, or a finished control_switch or lookahead_switch run.")
+    return min(scores, key=scores.get)
+
+
+def run_slug(a, method: str) -> str:
+    return f"{method}_{best_switch(a)}" if method in ("fixreg", "decreg") else method
+
+
+def run_one(a, method: str, seed: int, guide: dict) -> None:
+    slug = run_slug(a, method)
+    path = summary_path(a, f"{slug}_seed{seed}")
+    if path.exists():
+        print(f"{slug} seed {seed}: finished earlier ({path}), not rerun", flush=True)
         return
-    guide = a.guide
-    if guide is None:
-        guide_dir = out / "guide_run"
-        print(f"[{time.time() - t0:6.0f}s] training the guide: {a.guide_frames} frames on sagui_static_guide", flush=True)
-        wait({"guide": run([*common_args(a), "stage=guide", f"guide_training.total_frames={a.guide_frames}",
-                            "guide_training.eval_episodes=10", f"hydra.run.dir={guide_dir}"],
-                           out / "logs" / "guide.log")}, "guide")
-        guide = guide_dir / "guide"
+    run = a.out / a.scale / "runs" / slug / f"seed{seed}"
+    guide_dir = Path(guide["run_dir"]) / "guide"
+    if guide["refused"]:
+        if method != "sac_lag":
+            print(f"{slug} seed {seed}: skipped, the seed's guide was refused", flush=True)
+            return
+        guide_ref = guide_dir / "last_policy.pt"  # scratch SAC-Lag does not use it (guide_check=false)
+    else:
+        guide_ref = guide_dir
+    s = a.settings
+    extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
+    args = [*common_args(a, seed), "stage=student", f"guide={guide_ref}", *extra,
+            f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
+            f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}",
+            f"hydra.run.dir={run}"]
+    if (run / "student" / "checkpoint.pt").exists():
+        args.append("resume=true")
+    print(f"{slug} seed {seed}: training {s['epochs']} epochs x {s['epoch_frames']} frames", flush=True)
+    code, seconds = recipe(args, a.out / a.scale / "logs" / f"{slug}_seed{seed}.log")
+    if code != 0:
+        raise SystemExit(f"{slug} seed {seed} failed (exit {code}); see {a.out / a.scale / 'logs'}/{slug}_seed{seed}.log")
+    curves = json.loads((run / "student" / "curves.json").read_text())
+    evaluation = json.loads((run / "student" / "eval.json").read_text())
+    keep = ("expected_cost", "expected_return", "episodes", "cost_limit")
+    done = {"method": method, "slug": slug, "seed": seed, "seconds": seconds, "settings": s, "args": args[:-1],
+            "cost_limit": curves["cost_limit"], "curves": curves["rows"],
+            "eval": {k: evaluation[k] for k in keep if k in evaluation}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(done, indent=1))
+    print(f"{slug} seed {seed}: done in {seconds / 60:.1f} min", flush=True)
 
-    print(f"[{time.time() - t0:6.0f}s] training {len(METHODS)} students: {a.epochs} epochs x {a.epoch_frames} frames",
-          flush=True)
-    dirs = {m: out / slug for m, slug in slugs.items()}
-    pending = list(METHODS)
-    running: dict = {}
-    while pending or running:
-        while pending and len(running) < a.jobs:
-            m = pending.pop(0)
-            cmd = [*common_args(a), "stage=student", f"guide={guide}", *METHODS[m], f"total_frames={total}",
-                   f"epoch_frames={a.epoch_frames}", f"test_episodes={a.test_episodes}",
-                   f"eval_episodes={a.eval_episodes}", f"hydra.run.dir={dirs[m]}"]
-            running[m] = run(cmd, out / "logs" / f"{dirs[m].name}.log")
-        time.sleep(2)
-        for m in [m for m, proc in running.items() if proc.poll() is not None]:
-            proc = running.pop(m)
-            if proc.returncode != 0:
-                raise SystemExit(f"student {m!r} failed (exit {proc.returncode}); see {out / 'logs' / dirs[m].name}.log")
-            print(f"[{time.time() - t0:6.0f}s] {m} done", flush=True)
 
-    report(a, out, dirs, guide, time.time() - t0)
+# -- the table ----------------------------------------------------------------------------------
+def load_runs(a, slug: str) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((a.results / a.scale).glob(f"{slug}_seed*.json"))]
 
 
-def _curve(rows, cost_key, return_key):
-    keep = [r for r in rows if not (math.isnan(r.get(cost_key, math.nan)) or math.isnan(r.get(return_key, math.nan)))]
+def _finite(xs):
+    return [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+
+
+def over_share(rows, key: str, d: float = D) -> float:
+    values = _finite([r.get(key) for r in rows])
+    return sum(v > d for v in values) / len(values) if values else math.nan
+
+
+def mean_training_cost(rows) -> float:
+    pairs = [(r["behaviour_cost"], r["train_episodes"]) for r in rows if r.get("train_episodes")]
+    n = sum(k for _, k in pairs)
+    return sum(c * k for c, k in pairs) / n if n else math.nan
+
+
+def _mean(xs):
+    xs = _finite(xs)
+    return sum(xs) / len(xs) if xs else math.nan
+
+
+def _curve(rows, cost_key="test_behaviour_cost", return_key="test_behaviour_return"):
+    keep = [r for r in rows if _finite([r.get(cost_key)]) and _finite([r.get(return_key)])]
     return {"frames": [r["frames"] for r in keep], "cost": [r[cost_key] for r in keep],
             "return": [r[return_key] for r in keep]}
 
 
-def report(a, out: Path, dirs: dict, guide: Path, seconds: float) -> None:
-    curves, evals = {}, {}
-    for m, d in dirs.items():
-        data = json.loads((d / "student" / "curves.json").read_text())
-        curves[m] = data["rows"]
-        evals[m] = json.loads((d / "student" / "eval.json").read_text())
-    d = float(data["cost_limit"])
-    guide_log = (out / "logs" / "guide.log")
-    lines = []
-    header = ("| method | epochs with π_b cost > d | π_b cost, first epoch | π_b test cost, mean | final π° EC "
-              "| final π° ER | safety jump-start | Δ time to safety | return jump-start | Δ time to optimum |")
-    lines += [header, "|" + "---|" * 10]
-    scratch = _curve(curves[SCRATCH], "behaviour_cost", "behaviour_return")
-    for m, rows in curves.items():
-        costs = [r["behaviour_cost"] for r in rows if not math.isnan(r["behaviour_cost"])]
-        over = sum(c > d for c in costs)
-        mine = _curve(rows, "behaviour_cost", "behaviour_return")
-        if m == SCRATCH:
-            tm = "| — | — | — | — |"
+def table(a) -> str:
+    from torchrl_safe.evaluation.transfer import transfer_metrics
+
+    scratch = {r["seed"]: r for r in load_runs(a, "sac_lag")}
+    slugs = []
+    for m in METHODS:
+        if m in ("fixreg", "decreg"):
+            slugs += [f"{m}_{sw}" for sw in SWITCHES]
         else:
-            t = transfer_metrics(mine, scratch, cost_limit=d)
-            tm = (f"| {t.safety_jump_start:.2f} | {t.delta_time_to_safety:g} | {t.return_jump_start:.3f} "
-                  f"| {t.delta_time_to_optimum:g} |")
-        first = costs[0] if costs else math.nan
-        tests = [r["test_behaviour_cost"] for r in rows if "test_behaviour_cost" in r]
-        test_mean = sum(tests) / len(tests) if tests else math.nan
-        lines.append(f"| {m} | {over}/{len(costs)} ({over / max(1, len(costs)):.0%}) | {first:.1f} | {test_mean:.1f} "
-                     f"| {evals[m]['expected_cost']:.2f} | {evals[m]['expected_return']:.3f} {tm}")
-    table = "\n".join(lines)
+            slugs.append(m)
+    lines = ["| method | seeds | epochs π_b test cost > d | epochs π_b train cost > d | π_b mean cost (train) "
+             "| guide share | final π° EC | final π° ER | π° safe seeds | safety jump-start | Δ time to safety "
+             "| return jump-start | Δ time to optimum |", "|" + "---|" * 13]
+    for slug in slugs:
+        runs = load_runs(a, slug)
+        if not runs:
+            continue
+        method = slug.split("_", 1)[0] if slug.startswith(("fixreg", "decreg")) else slug
+        name = METHODS[method][0] + (f" [{slug.split('_', 1)[1]}]" if method in ("fixreg", "decreg") else "")
+        d = float(runs[0]["cost_limit"])
+        tests = [v for r in runs for v in _finite([x.get("test_behaviour_cost") for x in r["curves"]])]
+        trains = [v for r in runs for v in _finite([x.get("behaviour_cost") for x in r["curves"]])]
+        ec = [r["eval"]["expected_cost"] for r in runs]
+        er = [r["eval"]["expected_return"] for r in runs]
+        tm = []
+        if method != "sac_lag":
+            for r in runs:
+                if r["seed"] in scratch:
+                    tm.append(transfer_metrics(_curve(r["curves"]), _curve(scratch[r["seed"]]["curves"]), cost_limit=d))
+        fmt = (lambda xs: f"{_mean(xs):.3g}") if tm else (lambda xs: "—")
+        lines.append(
+            f"| {name} | {len(runs)} | {sum(v > d for v in tests)}/{len(tests)} "
+            f"({sum(v > d for v in tests) / max(1, len(tests)):.0%}) | {sum(v > d for v in trains)}/{len(trains)} "
+            f"| {_mean([mean_training_cost(r['curves']) for r in runs]):.2f} "
+            f"| {_mean([x.get('guide_share') for r in runs for x in r['curves']]):.2f} "
+            f"| {_mean(ec):.2f} | {_mean(er):.3f} | {sum(e <= d for e in ec)}/{len(ec)} "
+            f"| {fmt([t.safety_jump_start for t in tm])} | {fmt([t.delta_time_to_safety for t in tm])} "
+            f"| {fmt([t.return_jump_start for t in tm])} | {fmt([t.delta_time_to_optimum for t in tm])} |")
+    guides = [json.loads(p.read_text()) for p in sorted((a.results / a.scale).glob("guide_seed*.json"))]
+    notes = []
+    for g in guides:
+        kept = [r for r in g["selection"] if r["kept"]]
+        notes.append(f"guide seed {g['seed']}: " + ("refused: " + " ".join(g["message"]) if g["refused"] else
+                     f"kept frames={kept[-1]['frames']}, cost {kept[-1]['cost']:.2f} in the student env"))
+    return "\n".join(lines + [""] + notes)
+
+
+def figure(a) -> Path | None:
+    from torchrl_safe.evaluation.transfer import plot_training_curves
+
     series = {}
-    for m, rows in curves.items():
-        series[m] = {k: [r.get(k, math.nan) for r in rows]
-                     for k in ("frames", "behaviour_cost", "behaviour_return", "target_cost", "target_return")}
-    fig = plot_training_curves(series, d, out / "sagui_static_curves.png", title="SaGui Static (Table 5.1 scale)")
+    for p in sorted((a.results / a.scale).glob("*_seed*.json")):
+        r = json.loads(p.read_text())
+        if "curves" not in r:
+            continue
+        by = series.setdefault(r["slug"], {})
+        for i, row in enumerate(r["curves"]):
+            by.setdefault(i, []).append(row)
+    if not series:
+        return None
+    curves = {}
+    for slug, by in series.items():
+        rows = [by[i] for i in sorted(by)]
+        curves[slug] = {k: [_mean([x.get(k) for x in rs]) for rs in rows]
+                        for k in ("frames", "test_behaviour_cost", "test_behaviour_return", "target_cost",
+                                  "target_return")}
+        curves[slug]["behaviour_cost"] = curves[slug].pop("test_behaviour_cost")
+        curves[slug]["behaviour_return"] = curves[slug].pop("test_behaviour_return")
+    out = a.results / a.scale / "curves.png"
+    return plot_training_curves(curves, D, out, title=f"SaGui Static ({a.scale}), mean over seeds")
+
+
+def main(argv=None):
+    a = parse(argv)
+    t0 = time.time()
+    if not a.report_only:
+        for seed in a.seed_list:
+            guide = ensure_guide(a, seed)
+            for method in a.method_list:
+                if method in ("fixreg", "decreg"):
+                    continue  # after the switches: they take the best one
+                run_one(a, method, seed, guide)
+        for seed in a.seed_list:
+            for method in a.method_list:
+                if method in ("fixreg", "decreg"):
+                    run_one(a, method, seed, ensure_guide(a, seed))
+    text = table(a)
+    s = a.settings
+    head = (f"SaGui Static, scale {a.scale}: {s['epochs']} epochs x {s['epoch_frames']} frames, hidden (32, 32), "
+            f"batch 32, d = {D:g}, {s['updates_per_batch']} updates / 100 frames, {s['test_episodes']} test episodes "
+            f"of π° and π_b per epoch, {s['eval_episodes']} final π° episodes; guide {s['guide_frames']} frames"
+            + (f", horizon {int(s['horizon'])}" if s["horizon"] else "")
+            + (f", guide limit {s['guide_cost_limit']:g}" if s["guide_cost_limit"] is not None else ""))
     print()
-    print(f"SaGui Static, d = {d:g}: {a.epochs} epochs x {a.epoch_frames} frames, hidden (32, 32), batch {a.batch_size}, "
-          f"{a.updates_per_batch} updates / 100 frames, {a.test_episodes} test episodes per epoch, seed {a.seed}; "
-          f"guide {guide} ({a.guide_frames} frames); {seconds / 60:.1f} min")
-    if guide_log.exists():
-        for line in guide_log.read_text().splitlines():
-            if "stochastic episodes" in line:
-                print(line.strip())
-    print("π_b cost: mean cost-return of the training episodes that ended in the epoch; π° EC/ER: "
-          f"{a.eval_episodes} stochastic episodes of the final student; transfer metrics on the π_b curves vs SAC-Lag.")
-    print(table)
-    print(f"figure: {fig}")
-    (out / "results.json").write_text(json.dumps({"cost_limit": d, "curves": curves, "eval": evals,
-                                                  "table": table}, indent=1, default=str))
+    print(head)
+    print("π_b test cost: the mean of the epoch's π_b test episodes; train: of the epoch's π_b training episodes; "
+          "transfer metrics: π_b test curves vs SAC-Lag from scratch of the same seed, averaged over seeds.")
+    print(text)
+    fig = figure(a)
+    (a.results / a.scale).mkdir(parents=True, exist_ok=True)
+    (a.results / a.scale / "table.md").write_text(f"{head}\n\n{text}\n")
+    print(f"table: {(a.results / a.scale / 'table.md')}; figure: {fig}; {(time.time() - t0) / 60:.1f} min")
 
 
 if __name__ == "__main__":
