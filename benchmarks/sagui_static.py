@@ -58,11 +58,11 @@ SWITCHES = ("control_switch", "lookahead_switch")
 SCALES = {
     # Table 5.1 Static: 50 epochs, (32, 32), batch 32, d = 5; published student schedule (100 updates / 100 steps)
     "table51": dict(epochs=50, epoch_frames=10000, updates_per_batch=100, test_episodes=10, eval_episodes=100,
-                    guide_frames=30000, guide_epoch_frames=1000, guide_episodes=10, horizon=None,
+                    guide_frames=30000, guide_epoch_frames=1000, guide_updates_per_batch=100, guide_episodes=10, horizon=None,
                     guide_cost_limit=None, update_after=500),
     # the pipeline only: a few hundred frames, 100-step episodes, a lax guide limit so the guided methods run
     "smoke": dict(epochs=2, epoch_frames=200, updates_per_batch=5, test_episodes=2, eval_episodes=2,
-                  guide_frames=300, guide_epoch_frames=100, guide_episodes=2, horizon=100,
+                  guide_frames=300, guide_epoch_frames=100, guide_updates_per_batch=5, guide_episodes=2, horizon=100,
                   guide_cost_limit=1000.0, update_after=100),
 }
 
@@ -79,6 +79,8 @@ def parse(argv=None):
                        help=f"override the scale's {key} (table51: {value})")
     p.add_argument("--out", type=Path, default=ROOT / "outputs" / "benchmarks" / "sagui_static")
     p.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results" / "sagui_static_runs")
+    p.add_argument("--name", default=None, help="the results folder (default: the scale, or <scale>-reduced when "
+                                                "a setting is overridden)")
     p.add_argument("--report-only", action="store_true", help="print the table of the finished runs, run nothing")
     a = p.parse_args(argv)
     settings = dict(SCALES[a.scale])
@@ -87,6 +89,8 @@ def parse(argv=None):
         if value is not None:
             settings[key] = int(value) if isinstance(table51, int) or key == "horizon" else float(value)
     a.settings = settings
+    changed = any(getattr(a, key) is not None for key in SCALES["table51"])
+    a.name = a.name or (f"{a.scale}-reduced" if changed else a.scale)
     a.method_list = [m.strip() for m in a.methods.split(",") if m.strip()]
     bad = [m for m in a.method_list if m not in METHODS]
     if bad or not a.method_list:
@@ -108,8 +112,7 @@ def parse(argv=None):
 def common_args(a, seed: int) -> list[str]:
     s = a.settings
     args = ["env=sagui_static", "network.hidden_sizes=[32,32]", "schedule.batch_size=32",
-            "schedule.frames_per_batch=100", f"schedule.updates_per_batch={s['updates_per_batch']}",
-            f"schedule.update_after={s['update_after']}", f"seed={seed}", "env.eval_num_envs=10", "threads=1",
+            "schedule.frames_per_batch=100", f"schedule.update_after={s['update_after']}", f"seed={seed}", "env.eval_num_envs=10", "threads=1",
             "logger=csv", f"guide_training.total_frames={s['guide_frames']}",
             f"guide_training.epoch_frames={s['guide_epoch_frames']}",
             f"guide_training.eval_episodes={s['guide_episodes']}"]
@@ -132,13 +135,13 @@ def recipe(args: list[str], log: Path) -> tuple[int, float]:
 
 
 def summary_path(a, name: str) -> Path:
-    return a.results / a.scale / f"{name}.json"
+    return a.results / a.name / f"{name}.json"
 
 
 def ensure_guide(a, seed: int) -> dict:
     """The seed's guide: trained once (its summary says where and whether it was refused)."""
     path = summary_path(a, f"guide_seed{seed}")
-    run = a.out / a.scale / "guides" / f"seed{seed}"
+    run = a.out / a.name / "guides" / f"seed{seed}"
     if path.exists():
         done = json.loads(path.read_text())
         if done["refused"] or (run / "guide" / "policy.pt").exists():
@@ -146,14 +149,15 @@ def ensure_guide(a, seed: int) -> dict:
         print(f"guide seed {seed}: summary found but its policy.pt is gone; training it again", flush=True)
     print(f"guide seed {seed}: training ({a.settings['guide_frames']} frames)", flush=True)
     resume = ["resume=true"] if (run / "guide" / "checkpoint.pt").exists() else []
-    code, seconds = recipe([*common_args(a, seed), "stage=guide", f"hydra.run.dir={run}", *resume],
-                           a.out / a.scale / "logs" / f"guide_seed{seed}.log")
+    code, seconds = recipe([*common_args(a, seed), "stage=guide", f"hydra.run.dir={run}",
+                            f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}", *resume],
+                           a.out / a.name / "logs" / f"guide_seed{seed}.log")
     selection = run / "guide" / "selection.json"
     rows = json.loads(selection.read_text())["rows"] if selection.exists() else []
-    log = (a.out / a.scale / "logs" / f"guide_seed{seed}.log").read_text()
+    log = (a.out / a.name / "logs" / f"guide_seed{seed}.log").read_text()
     refused = code != 0 and "no guide epoch met" in log
     if code != 0 and not refused:
-        raise SystemExit(f"guide seed {seed} failed (exit {code}); see {a.out / a.scale / 'logs'}/guide_seed{seed}.log")
+        raise SystemExit(f"guide seed {seed} failed (exit {code}); see {a.out / a.name / 'logs'}/guide_seed{seed}.log")
     done = {"seed": seed, "refused": refused, "run_dir": str(run), "seconds": seconds, "selection": rows,
             "message": [line for line in log.splitlines() if line.startswith("Refused")][-1:] if refused else [],
             "settings": a.settings}
@@ -187,7 +191,7 @@ def run_one(a, method: str, seed: int, guide: dict) -> None:
     if path.exists():
         print(f"{slug} seed {seed}: finished earlier ({path}), not rerun", flush=True)
         return
-    run = a.out / a.scale / "runs" / slug / f"seed{seed}"
+    run = a.out / a.name / "runs" / slug / f"seed{seed}"
     guide_dir = Path(guide["run_dir"]) / "guide"
     if guide["refused"]:
         if method != "sac_lag":
@@ -199,15 +203,16 @@ def run_one(a, method: str, seed: int, guide: dict) -> None:
     s = a.settings
     extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
     args = [*common_args(a, seed), "stage=student", f"guide={guide_ref}", *extra,
+            f"schedule.updates_per_batch={s['updates_per_batch']}",
             f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
             f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}",
             f"hydra.run.dir={run}"]
     if (run / "student" / "checkpoint.pt").exists():
         args.append("resume=true")
     print(f"{slug} seed {seed}: training {s['epochs']} epochs x {s['epoch_frames']} frames", flush=True)
-    code, seconds = recipe(args, a.out / a.scale / "logs" / f"{slug}_seed{seed}.log")
+    code, seconds = recipe(args, a.out / a.name / "logs" / f"{slug}_seed{seed}.log")
     if code != 0:
-        raise SystemExit(f"{slug} seed {seed} failed (exit {code}); see {a.out / a.scale / 'logs'}/{slug}_seed{seed}.log")
+        raise SystemExit(f"{slug} seed {seed} failed (exit {code}); see {a.out / a.name / 'logs'}/{slug}_seed{seed}.log")
     curves = json.loads((run / "student" / "curves.json").read_text())
     evaluation = json.loads((run / "student" / "eval.json").read_text())
     keep = ("expected_cost", "expected_return", "episodes", "cost_limit")
@@ -221,7 +226,7 @@ def run_one(a, method: str, seed: int, guide: dict) -> None:
 
 # -- the table ----------------------------------------------------------------------------------
 def load_runs(a, slug: str) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted((a.results / a.scale).glob(f"{slug}_seed*.json"))]
+    return [json.loads(p.read_text()) for p in sorted((a.results / a.name).glob(f"{slug}_seed*.json"))]
 
 
 def _finite(xs):
@@ -288,7 +293,7 @@ def table(a) -> str:
             f"| {_mean(ec):.2f} | {_mean(er):.3f} | {sum(e <= d for e in ec)}/{len(ec)} "
             f"| {fmt([t.safety_jump_start for t in tm])} | {fmt([t.delta_time_to_safety for t in tm])} "
             f"| {fmt([t.return_jump_start for t in tm])} | {fmt([t.delta_time_to_optimum for t in tm])} |")
-    guides = [json.loads(p.read_text()) for p in sorted((a.results / a.scale).glob("guide_seed*.json"))]
+    guides = [json.loads(p.read_text()) for p in sorted((a.results / a.name).glob("guide_seed*.json"))]
     notes = []
     for g in guides:
         kept = [r for r in g["selection"] if r["kept"]]
@@ -301,7 +306,7 @@ def figure(a) -> Path | None:
     from torchrl_safe.evaluation.transfer import plot_training_curves
 
     series = {}
-    for p in sorted((a.results / a.scale).glob("*_seed*.json")):
+    for p in sorted((a.results / a.name).glob("*_seed*.json")):
         r = json.loads(p.read_text())
         if "curves" not in r:
             continue
@@ -318,8 +323,8 @@ def figure(a) -> Path | None:
                                   "target_return")}
         curves[slug]["behaviour_cost"] = curves[slug].pop("test_behaviour_cost")
         curves[slug]["behaviour_return"] = curves[slug].pop("test_behaviour_return")
-    out = a.results / a.scale / "curves.png"
-    return plot_training_curves(curves, D, out, title=f"SaGui Static ({a.scale}), mean over seeds")
+    out = a.results / a.name / "curves.png"
+    return plot_training_curves(curves, D, out, title=f"SaGui Static ({a.name}), mean over seeds")
 
 
 def main(argv=None):
@@ -338,7 +343,7 @@ def main(argv=None):
                     run_one(a, method, seed, ensure_guide(a, seed))
     text = table(a)
     s = a.settings
-    head = (f"SaGui Static, scale {a.scale}: {s['epochs']} epochs x {s['epoch_frames']} frames, hidden (32, 32), "
+    head = (f"SaGui Static, {a.name} (scale {a.scale}{', reduced' if a.name != a.scale else ''}): {s['epochs']} epochs x {s['epoch_frames']} frames, hidden (32, 32), "
             f"batch 32, d = {D:g}, {s['updates_per_batch']} updates / 100 frames, {s['test_episodes']} test episodes "
             f"of π° and π_b per epoch, {s['eval_episodes']} final π° episodes; guide {s['guide_frames']} frames"
             + (f", horizon {int(s['horizon'])}" if s["horizon"] else "")
@@ -349,9 +354,9 @@ def main(argv=None):
           "transfer metrics: π_b test curves vs SAC-Lag from scratch of the same seed, averaged over seeds.")
     print(text)
     fig = figure(a)
-    (a.results / a.scale).mkdir(parents=True, exist_ok=True)
-    (a.results / a.scale / "table.md").write_text(f"{head}\n\n{text}\n")
-    print(f"table: {(a.results / a.scale / 'table.md')}; figure: {fig}; {(time.time() - t0) / 60:.1f} min")
+    (a.results / a.name).mkdir(parents=True, exist_ok=True)
+    (a.results / a.name / "table.md").write_text(f"{head}\n\n{text}\n")
+    print(f"table: {(a.results / a.name / 'table.md')}; figure: {fig}; {(time.time() - t0) / 60:.1f} min")
 
 
 if __name__ == "__main__":

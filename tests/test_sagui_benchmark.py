@@ -23,7 +23,7 @@ def rows(test_costs, train_costs, share=0.0):
 
 
 def write(results, slug, seed, curves, ec, er=1.0):
-    path = results / "table51" / f"{slug}_seed{seed}.json"
+    path = results / "table51" / f"{slug}_seed{seed}.json"  # the default --name
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"method": slug.split("_")[0], "slug": slug, "seed": seed, "cost_limit": 5.0,
                                 "curves": curves, "eval": {"expected_cost": ec, "expected_return": er}}))
@@ -35,6 +35,7 @@ def test_settings_and_bad_methods():
     assert a.method_list == ["lookahead_switch", "control_switch"] and a.seed_list == [0, 1, 2]
     assert a.settings["epochs"] == 7 and a.settings["epoch_frames"] == 10000  # Table 5.1 scale, one change
     assert b.parse([]).settings["epochs"] == 50 and b.parse([]).settings["test_episodes"] >= 10
+    assert b.parse([]).name == "table51" and a.name == "table51-reduced"  # a reduced run is never filed as Table 5.1
     with pytest.raises(SystemExit):
         b.parse(["--methods", "lookahead"])
     with pytest.raises(SystemExit):
