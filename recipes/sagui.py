@@ -6,19 +6,30 @@
     python recipes/sagui.py stage=student guide=<run dir or policy.pt> sampling=linear_decay reg=fixreg
     python recipes/sagui.py stage=student guide=... sampling=student_only reg=none   # SAC-Lag from scratch
     python recipes/sagui.py stage=student guide=... critic=gaussian alpha=0.5         # risk-averse SaGui
+    python recipes/sagui.py stage=student guide=... sampling=lookahead_switch          # not Algorithm 6: see below
 
 Guide (Algorithm 3): SAC-Lag with a fixed entropy weight on the goal-free guide env
 (``<env>_guide``) with the displacement reward of eq 5.5 replacing the (zero) env reward.
-Its ``policy.pt`` records the ordered observation parts it reads.
+Its ``policy.pt`` records the ordered observation parts it reads. After every guide epoch
+(``guide_training.epoch_frames``) the guide is checked alone *in the student env* through the safety
+mapping (``guide_training.eval_episodes`` stochastic episodes from the student's starts, with its
+horizon); the safest epoch within the guide's limit (``guide_training.cost_limit``, null = the guide
+env's d) is kept as ``policy.pt`` with its cost critic and d̄, and a guide that never meets the limit
+is refused with its measured cost (no ``policy.pt``; the last epoch is ``last_policy.pt``).
 
 Student (Algorithm 4): the guide/student switch policy collects (``sampling=``), the
 safety mapping feeds the guide the student's observation parts it knows, and the
-distillation loss (``reg=``) trains the student with the importance ratios of eq 5.8.
+distillation loss (``reg=``, default eq 5.6's w = omega) trains the student with the importance ratios
+of eq 5.8. The guide is first checked in the student env as above and refused if it fails
+(``guide_check``). ``sampling=lookahead_switch`` departs from Algorithm 6: the guide's cost critic
+judges each student action before it is executed (``torchrl_safe/collectors/switch_policy.py``).
 Each epoch (``epoch_frames``) tests the target policy pi° and the behaviour policy pi_b
 (``test_episodes`` each) and records the training episodes of pi_b.
 
-Outputs (Hydra run dir): ``guide/`` (policy.pt, progress.csv, checkpoint.pt) and ``student/``
-(policy.pt, progress.csv, checkpoint.pt, ``curves.json`` with one row per epoch,
+Outputs (Hydra run dir): ``guide/`` (policy.pt, last_policy.pt, kept/, selection.json with every check,
+progress.csv, checkpoint.pt) and ``student/`` (policy.pt, progress.csv, checkpoint.pt, ``curves.json``
+with one row per epoch: pi_b's and pi°'s costs and returns, the KL weight, omega, the guide's share
+of the epoch's steps and the update count,
 ``curves.png`` as in figures 5.6-5.8, eval.json, cost_distribution.png).
 """
 
