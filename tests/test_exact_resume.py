@@ -87,6 +87,22 @@ def test_sagui_student_sigkill_resume_is_bit_identical(tmp_path):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
+def test_sagui_guide_sigkill_resume_keeps_the_same_checks_and_guide(tmp_path):
+    # checks after every 50 frames, a checkpoint every 100: killed after the check at 150 (which the
+    # checkpoint at 100 does not cover), the resumed run redoes it and picks the same guide
+    args = [*OFF_POLICY, "env=sagui_static", "stage=guide", "guide_training.auxiliary_reward=none",
+            "guide_training.total_frames=300", "guide_training.epoch_frames=50", "guide_training.eval_episodes=2",
+            "guide_training.cost_limit=1000"]
+    a, b = _kill_then_resume("sagui.py", args, tmp_path, kill_at=150, sub="guide")
+    assert (a / "selection.json").read_bytes() == (b / "selection.json").read_bytes()
+    assert (a / "progress.csv").read_bytes() == (b / "progress.csv").read_bytes()
+    sa, sb = (torch.load(run / "policy.pt", weights_only=True) for run in (a, b))
+    assert sa["metadata"] == sb["metadata"]
+    assert all(torch.equal(sa["state_dict"][k], sb["state_dict"][k]) for k in sa["state_dict"])
+    assert all(torch.equal(sa["critics"]["cost"]["state_dict"][k], sb["critics"]["cost"]["state_dict"][k])
+               for k in sa["critics"]["cost"]["state_dict"])
+
+
 def test_cem_sigkill_resume_is_bit_identical(tmp_path):
     args = ["env=pointgoal_8bins", "algo=cem", "num_trajectories=2", "horizon=40", "algo.policy_hidden=[16,16]",
             "algo.k=5", "algo.value_steps=2", "checkpoint_every=2", "epochs=4"]
