@@ -74,8 +74,9 @@ def test_wcsac_sigkill_resume_is_bit_identical(tmp_path):
 
 def test_sagui_student_sigkill_resume_is_bit_identical(tmp_path):
     common = [*OFF_POLICY, "env=sagui_static", "guide_training.auxiliary_reward=none",
-              "guide_training.total_frames=100", "guide_training.eval_episodes=1", "total_frames=300",
-              "epoch_frames=100", "test_episodes=1", "eval_episodes=2"]
+              "guide_training.total_frames=100", "guide_training.epoch_frames=100", "guide_training.eval_episodes=1",
+              "total_frames=300", "epoch_frames=100", "test_episodes=1", "eval_episodes=2",
+              "guide_check=false"]  # an untrained guide is not safe in the student env
     # an untrained guide is a guide all the same (and saves a recipe run)
     env = make_env("sagui_static_guide", batch_size=1, seed=0)
     actor, net = build_actor(env, {"hidden_sizes": [8]})
@@ -84,6 +85,22 @@ def test_sagui_student_sigkill_resume_is_bit_identical(tmp_path):
     a, b = _kill_then_resume("sagui.py", args, tmp_path, kill_at=150, sub="student")
     for name in ("progress.csv", "eval.json", "curves.json"):
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_sagui_guide_sigkill_resume_keeps_the_same_checks_and_guide(tmp_path):
+    # checks after every 50 frames, a checkpoint every 100: killed after the check at 150 (which the
+    # checkpoint at 100 does not cover), the resumed run redoes it and picks the same guide
+    args = [*OFF_POLICY, "env=sagui_static", "stage=guide", "guide_training.auxiliary_reward=none",
+            "guide_training.total_frames=300", "guide_training.epoch_frames=50", "guide_training.eval_episodes=2",
+            "guide_training.cost_limit=1000"]
+    a, b = _kill_then_resume("sagui.py", args, tmp_path, kill_at=150, sub="guide")
+    assert (a / "selection.json").read_bytes() == (b / "selection.json").read_bytes()
+    assert (a / "progress.csv").read_bytes() == (b / "progress.csv").read_bytes()
+    sa, sb = (torch.load(run / "policy.pt", weights_only=True) for run in (a, b))
+    assert sa["metadata"] == sb["metadata"]
+    assert all(torch.equal(sa["state_dict"][k], sb["state_dict"][k]) for k in sa["state_dict"])
+    assert all(torch.equal(sa["critics"]["cost"]["state_dict"][k], sb["critics"]["cost"]["state_dict"][k])
+               for k in sa["critics"]["cost"]["state_dict"])
 
 
 def test_cem_sigkill_resume_is_bit_identical(tmp_path):
