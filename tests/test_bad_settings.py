@@ -237,7 +237,7 @@ CASES = [
     ("sagui", ["env=sagui_static", "guide_training.position_key=agent_position"],
      "guide_training.position_key='agent_position' is not an observation of the guide env sagui_static_guide"),
     ("wcsac", ["env.overrides.cost_limit=1e39"], "env.overrides.cost_limit=1e+39 is not allowed: it must lie in "),
-    ("wcsac", ["device=cuda"], "device='cuda' is not allowed: this recipe runs on the CPU only"),
+    ("wcsac", ["device=cuda"], "device='cuda' is not allowed: this run is on the CPU only"),
     ("cem", [*CEM_SMALL, "device=cuda"], "device='cuda' is not allowed"),
     ("cem", [*CEM_SMALL, "algo.features=[5]"], "algo.features=[5] is not allowed: agent_pos of env=basicnav has 2 "
                                                "entries, so the indices must lie in [0, 1]."),

@@ -206,7 +206,7 @@ def test_the_group_update_device_is_checked(device, message):
     require_device(OmegaConf.create({"device": "cpu"}), accelerator=True)
     with pytest.raises(ConfigError, match=message):
         require_device(OmegaConf.create({"device": device}), accelerator=True)
-    with pytest.raises(ConfigError, match="runs on the CPU only"):
+    with pytest.raises(ConfigError, match="this run is on the CPU only"):
         require_device(OmegaConf.create({"device": "cuda"}))
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="0 CUDA device"):

@@ -173,8 +173,8 @@ def require_device(cfg, key: str = "device", accelerator: bool = False) -> None:
         return
     value = _get(cfg, key)
     if not accelerator:
-        raise ConfigError(f"{key}={value!r} is not allowed: this recipe runs on the CPU only (the setting is passed "
-                          "only to the vectorized update of seeds=[...]); allowed: cpu.")
+        raise ConfigError(f"{key}={value!r} is not allowed: this run is on the CPU only (a GPU is used only by the "
+                          "batched update of recipes/wcsac.py seeds=[...]); allowed: cpu.")
     text = str(value)
     if not (text == "cuda" or (text.startswith("cuda:") and text[5:].isdigit())):
         raise ConfigError(f"{key}={value!r} is not allowed: allowed: cpu, cuda, cuda:<index>.")
