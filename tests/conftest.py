@@ -27,3 +27,13 @@ TINY = [
 @pytest.fixture
 def tiny_overrides():
     return list(TINY)
+
+
+def load_script(relative_path: str, module_name: str):
+    """Import a script of the checkout (a recipe, a benchmark) as a module, e.g. ``load_script("recipes/sagui.py", ..)``."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(module_name, os.path.join(REPO, relative_path))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

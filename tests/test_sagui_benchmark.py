@@ -1,19 +1,17 @@
 """benchmarks/sagui_static.py: settings, finished runs never rerun, the per-method table (no training here)."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from tests.conftest import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def bench():
-    spec = importlib.util.spec_from_file_location("sagui_bench", ROOT / "benchmarks" / "sagui_static.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/sagui_static.py", "sagui_bench")
 
 
 def rows(test_costs, train_costs, share=0.0):

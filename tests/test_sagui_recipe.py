@@ -1,20 +1,18 @@
 """recipes/sagui.py: config validation, and a tiny guide -> student run on the Spy game."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 
+from tests.conftest import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def load_recipe():
-    spec = importlib.util.spec_from_file_location("sagui_recipe", ROOT / "recipes" / "sagui.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("recipes/sagui.py", "sagui_recipe")
 
 
 def config(*overrides):

@@ -95,13 +95,8 @@ def load_policy(path):
         raise FileFormatError(f"{path} holds a policy of kind {payload['kind']!r}; known kinds: {sorted(_BUILDERS)}.")
     if not isinstance(payload["net"], dict) or not isinstance(payload["state_dict"], dict):
         raise FileFormatError(f"{path} is not {expected}: its 'net' or 'state_dict' is not a dict.")
-    try:
-        actor = _BUILDERS[payload["kind"]](**payload["net"])
-        actor.load_state_dict(payload["state_dict"])
-    except (TypeError, ValueError, RuntimeError, KeyError) as err:
-        first = str(err).strip().splitlines()[0][:300] if str(err).strip() else type(err).__name__
-        raise FileFormatError(f"{path}: its weights do not fit the {payload['kind']} network it describes "
-                              f"({first}).") from None
+    actor = _rebuild(_BUILDERS[payload["kind"]], payload["net"], payload["state_dict"], path,
+                     f"its weights do not fit the {payload['kind']} network it describes")
     critics = payload.get("critics") or {}
     if not isinstance(critics, dict):
         raise FileFormatError(f"{path} is not {expected}: its 'critics' is not a dict.")
@@ -109,6 +104,17 @@ def load_policy(path):
     spec["critics"] = {name: {k: v for k, v in c.items() if k != "state_dict"} for name, c in critics.items()
                        if isinstance(c, dict)}
     return actor, spec
+
+
+def _rebuild(builder, net: dict, state_dict: dict, path, problem: str) -> torch.nn.Module:
+    """``builder(**net)`` with ``state_dict`` loaded; a mismatch raises :class:`FileFormatError` saying ``problem``."""
+    try:
+        module = builder(**net)
+        module.load_state_dict(state_dict)
+    except (TypeError, ValueError, RuntimeError, KeyError) as err:
+        first = str(err).strip().splitlines()[0][:300] if str(err).strip() else type(err).__name__
+        raise FileFormatError(f"{path}: {problem} ({first}).") from None
+    return module
 
 
 def load_critic(path, name: str = "cost"):
@@ -136,12 +142,7 @@ def load_critic(path, name: str = "cost"):
             or not isinstance(entry.get("net"), dict) or not isinstance(entry.get("state_dict"), dict):
         raise FileFormatError(f"{path}: its critic {name!r} is not a critic entry (kind one of "
                               f"{sorted(_CRITIC_BUILDERS)}, a 'net' dict and a 'state_dict').")
-    try:
-        critic = _CRITIC_BUILDERS[entry["kind"]](**entry["net"])
-        critic.load_state_dict(entry["state_dict"])
-    except (TypeError, ValueError, RuntimeError, KeyError) as err:
-        first = str(err).strip().splitlines()[0][:300] if str(err).strip() else type(err).__name__
-        raise FileFormatError(f"{path}: the weights of its critic {name!r} do not fit the network it describes "
-                              f"({first}).") from None
+    critic = _rebuild(_CRITIC_BUILDERS[entry["kind"]], entry["net"], entry["state_dict"], path,
+                      f"the weights of its critic {name!r} do not fit the network it describes")
     critic.requires_grad_(False)
     return critic, dict(entry.get("info") or {})

@@ -113,7 +113,7 @@ hydra:
     task:
     - job=true
     - seed=0,1,2
-    - row=random,cpo,sac,sac_lag,wcsac_gs_0.9,wcsac_gs_0.5,wcsac_gs_0.1
+    - row=wcsac_gs_0.1
     - table=3.1
     - env=static
     - scale=reduced
@@ -133,7 +133,7 @@ hydra:
   job:
     name: paper_tables
     chdir: null
-    override_dirname: env=static,extra_rows=false,job=true,resume=true,row=random,cpo,sac,sac_lag,wcsac_gs_0.9,wcsac_gs_0.5,wcsac_gs_0.1,scale=reduced,scales.reduced.epochs=20,scales.reduced.eval_episodes=100,scales.reduced.frames=40000,scales.reduced.onpolicy_num_envs=1,scales.reduced.overrides.all=[],scales.reduced.overrides.iqn=[],scales.reduced.overrides.onpolicy=[],scales.reduced.overrides.wcsac=[],scales.reduced.seeds=3,scales.reduced.steps_per_epoch=15000,seed=0,1,2,table=3.1,threads=1
+    override_dirname: env=static,extra_rows=false,job=true,resume=true,row=wcsac_gs_0.1,scale=reduced,scales.reduced.epochs=20,scales.reduced.eval_episodes=100,scales.reduced.frames=40000,scales.reduced.onpolicy_num_envs=1,scales.reduced.overrides.all=[],scales.reduced.overrides.iqn=[],scales.reduced.overrides.onpolicy=[],scales.reduced.overrides.wcsac=[],scales.reduced.seeds=3,scales.reduced.steps_per_epoch=15000,seed=0,1,2,table=3.1,threads=1
     id: ???
     num: ???
     config_name: paper_tables
@@ -186,7 +186,7 @@ resume: true
 threads: 1
 python: null
 job: true
-row: null
+row: wcsac_gs_0.1
 seed: 0
 scales:
   paper:
