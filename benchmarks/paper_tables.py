@@ -369,6 +369,61 @@ def recipe_command(cfg, table: Table, env: str, row: Row, seed: int, run_dir: Pa
     return args
 
 
+_UNCOMPARED = ("threads", "resume", "hydra.")  # how a run was executed, not what it computed
+
+
+def _compared(overrides) -> list[str]:
+    return [o for o in overrides if not any(o.split("=", 1)[0].startswith(k) for k in _UNCOMPARED)]
+
+
+def run_settings(cfg, table: Table, env: str, row: Row, seed: int) -> list[str]:
+    """What a run of ``row`` x ``seed`` computes, as this command would launch it: the recipe's overrides (its
+    ``.hydra/overrides.yaml``) or, for the random policy, its ``random_policy.json`` fields; threads, resume and
+    the run directory left out."""
+    if row.recipe == "random":
+        b = budget(cfg, table, env)
+        env_config, d, _ = table.envs[env]
+        return [f"env={env_config}", f"cost_limit={d}", f"seed={seed}", f"eval_episodes={b['eval_episodes']}",
+                *cfg["scales"][cfg["scale"]]["overrides"]["all"]]
+    return _compared(recipe_command(cfg, table, env, row, seed, Path("."))[1:])
+
+
+def recorded_settings(run_dir: Path) -> list[str] | None:
+    """:func:`run_settings` of the run that finished in ``run_dir``, read from its files (None if it has none)."""
+    hydra_overrides = run_dir / ".hydra" / "overrides.yaml"
+    if hydra_overrides.exists():
+        return _compared(str(o) for o in OmegaConf.load(hydra_overrides))
+    random_json = run_dir / "random_policy.json"
+    if random_json.exists():
+        r = read_json(random_json, "the random_policy.json of a finished random-policy run")
+        out = [f"env={r.get('env')}", f"cost_limit={r.get('cost_limit')}", f"seed={r.get('seed')}"]
+        if "eval_episodes" in r:  # written since session 11
+            out.append(f"eval_episodes={r['eval_episodes']}")
+        return out + list(r.get("overrides", []))
+    return None
+
+
+def stale_runs(cfg, table: Table, env: str, sweep: Path) -> list[str]:
+    """The finished runs in ``sweep`` whose settings differ from what this command would run, one line each."""
+    lines = []
+    for row in selected_rows(cfg, table):
+        for k in range(n_seeds(cfg, table)):
+            run_dir = sweep / row.name / f"seed{k}"
+            if not (run_dir / "eval.json").exists():
+                continue
+            recorded, wanted = recorded_settings(run_dir), run_settings(cfg, table, env, row, k)
+            if recorded is None:
+                continue
+            if row.recipe == "random" and not any(o.startswith("eval_episodes=") for o in recorded):
+                wanted = [o for o in wanted if not o.startswith("eval_episodes=")]
+            if sorted(recorded) != sorted(wanted):
+                gone = sorted(set(recorded) - set(wanted))
+                new = sorted(set(wanted) - set(recorded))
+                lines.append(f"{row.name}/seed{k}: ran with {', '.join(gone) or '(none)'}; this command has "
+                             f"{', '.join(new) or '(none)'}")
+    return lines
+
+
 def default_sweep_dir(cfg, table: Table, env: str) -> Path:
     """``benchmarks/results/runs/<tag>_<scale>`` for the reduced and paper scales, ``benchmarks/runs/..`` otherwise.
 
@@ -421,6 +476,7 @@ def _random_policy_run(cfg, table: Table, env: str, run_dir: Path, seed: int) ->
     evaluate_policy(eval_env, RandomPolicy(eval_env.action_spec), b["eval_episodes"], d,
                     run_dir=run_dir, label="random policy", exploration="random")
     atomic_write_text(run_dir / "random_policy.json", json.dumps({"env": env_config, "cost_limit": d, "seed": seed,
+                                                                   "eval_episodes": b["eval_episodes"],
                                                                    "overrides": overrides}, indent=1))
 
 
@@ -699,6 +755,11 @@ def main(cfg: DictConfig):
     if cfg.job:
         return run_job(cfg, Path(HydraConfig.get().runtime.output_dir))
     sweep = Path(cfg.sweep_dir).resolve() if cfg.sweep_dir else default_sweep_dir(cfg, table, env)
+    stale = stale_runs(cfg, table, env, sweep)  # a finished run counts only for the budget it was run at
+    if stale:
+        raise SystemExit(f"Refused: {len(stale)} finished run(s) in {sweep} were run with other settings than this "
+                         "command's, so the table would mix budgets:\n  " + "\n  ".join(stale) + "\nRun the "
+                         "command they were made with, move them away, or give another sweep_dir=.")
     if not cfg.aggregate_only:
         cmd = multirun_command(cfg, table, env, sweep)
         print("launching:", shlex.join(cmd), flush=True)

@@ -72,6 +72,12 @@ def test_table_3_1_end_to_end_and_resume(tmp_path):
     assert (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns == mtime
     assert [a["resumed"] for a in json.loads((sac_lag / "timing.json").read_text())] == [False, True]
 
+    # A finished run counts only for the budget it was run at: the same sweep at another budget is refused up front.
+    run = subprocess.run(cmd + ["scales.test.frames=200", "aggregate_only=true"], capture_output=True, text=True,
+                         timeout=300, cwd=ROOT)
+    assert run.returncode != 0 and "Refused: 5 finished run(s)" in run.stderr, run.stderr[-3000:]  # the off-policy rows
+    assert "sac/seed0: ran with total_frames=150; this command has total_frames=200" in run.stderr
+
 
 def test_run_commands_follow_the_table_and_scale():
     cfg = _cfg(table="3.1", scale="reduced")
@@ -175,3 +181,28 @@ def test_long_sweeps_keep_their_finished_runs_in_git_and_their_checkpoints_out()
             "timing.json", ".hydra/config.yaml"))], cwd=ROOT, capture_output=True, text=True).stdout.split()
         assert sorted(Path(p).name for p in ignored) == sorted(["checkpoint.pt", "checkpoint.prev.pt", "policy.pt"])
     assert pt.default_sweep_dir(_cfg(scale="smoke"), pt.TABLE_3_1, "static_table31").parent == ROOT / "benchmarks" / "runs"
+
+
+def test_finished_runs_at_another_budget_are_found(tmp_path):
+    """stale_runs compares a finished run's recorded settings (its .hydra/overrides.yaml or random_policy.json)
+    with what the command would run; threads, resume and the run directory do not count."""
+    cfg = _cfg(table="3.1", scale="test")
+    table, env = pt.validate_config(cfg)
+    rows = {r.name: r for r in pt.selected_rows(cfg, table)}
+    sac = tmp_path / "sac" / "seed0"
+    (sac / ".hydra").mkdir(parents=True)
+    recorded = pt.run_settings(cfg, table, env, rows["sac"], 0) + ["threads=4", "resume=true"]
+    (sac / ".hydra" / "overrides.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(recorded)))
+    (sac / "eval.json").write_text("{}")
+    rnd = tmp_path / "random" / "seed0"
+    rnd.mkdir(parents=True)
+    (rnd / "random_policy.json").write_text(json.dumps({"env": "static_table31", "cost_limit": 15.0, "seed": 0,
+                                                        "eval_episodes": 4, "overrides": list(
+                                                            cfg.scales.test.overrides["all"])}))
+    (rnd / "eval.json").write_text("{}")
+    assert pt.stale_runs(cfg, table, env, tmp_path) == []
+    changed = _cfg(table="3.1", scale="test", **{"scales.test.frames": 300, "scales.test.eval_episodes": 5})
+    stale = pt.stale_runs(changed, table, env, tmp_path)
+    assert len(stale) == 2
+    assert stale[0].startswith("sac/seed0: ran with") and "total_frames=300" in stale[0] and "eval_episodes=5" in stale[0]
+    assert stale[1] == "random/seed0: ran with eval_episodes=4; this command has eval_episodes=5"
