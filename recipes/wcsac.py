@@ -119,7 +119,9 @@ def main(cfg: DictConfig) -> dict | list:
     try:
         validate_known_keys(cfg, "wcsac")
         seeds = validate_seeds(cfg)
-        runs = None if seeds is None else run_configs(cfg, HydraConfig.get().overrides.task, run_dir)
+        hydra_cfg = HydraConfig.get()
+        runs = None if seeds is None else run_configs(
+            cfg, hydra_cfg.overrides.task, run_dir, hydra_cfg.job.config.override_dirname.exclude_keys)
         for run_cfg in [cfg] if runs is None else [r[0] for r in runs]:
             validate_wcsac_config(run_cfg, accelerator=runs is not None)
         checkpoints = [run_dir / "checkpoint.pt"] if runs is None else [d / "checkpoint.pt" for _, d, _ in runs]

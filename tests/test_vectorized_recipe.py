@@ -188,6 +188,28 @@ def test_run_configs_lay_out_a_multirun(tmp_path):
         run_configs(cfg, ["seeds=[4,7]", "seed=3"], tmp_path)
 
 
+def test_run_directories_are_named_as_hydra_names_a_multirun_job(tmp_path):
+    """Each run's directory is the name Hydra gives the job of a multirun with that run's overrides."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import open_dict
+
+    import torchrl_safe.training.hydra_support  # noqa: F401  (the structured configs the recipe's defaults use)
+    from torchrl_safe.training.hydra_support import run_name
+
+    launch = ["seeds=[4,7]", "alpha=[0.1,0.5]", "critic=iqn", "threads=1", "logger.backend=none", "resume=false",
+              "schedule.batch_size=32"]
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose(config_name="wcsac", overrides=launch, return_hydra_config=True)
+        exclude = list(cfg.hydra.job.config.override_dirname.exclude_keys)
+        with open_dict(cfg):
+            del cfg["hydra"]  # as the recipe sees its config
+        runs = run_configs(cfg, launch, tmp_path, exclude)
+        for _, directory, overrides in runs:
+            job = compose(config_name="wcsac", overrides=overrides, return_hydra_config=True)
+            assert directory == tmp_path / run_name(job.hydra.job.override_dirname)
+    assert "logger.backend-none" in runs[0][1].name and "threads" not in runs[0][1].name
+
+
 def test_a_bad_per_run_value_is_refused_before_work(tmp_path):
     out = _run(["seeds=[0,1]", "alpha=[0.5,1.5]", f"hydra.run.dir={tmp_path}"], expect=1)
     assert "alpha=1.5 is not allowed" in out.stderr

@@ -59,7 +59,7 @@ from torchrl_safe.training.off_policy import OffPolicyTrainer
 PER_RUN_KEYS = ("alpha", "cost_limit")
 """Settings that may be a list with one value per run (the maths is per run)."""
 PREVIOUS_NAME = "checkpoint.prev.pt"
-# Hydra's override_dirname leaves these out of run directory names (conf/wcsac.yaml hydra.job.config)
+# conf/wcsac.yaml's hydra.job.config.override_dirname.exclude_keys (the recipe passes the live value)
 _EXCLUDED = ("resume", "eval_episodes", "logger", "threads")
 
 
@@ -134,12 +134,15 @@ def _format(value) -> str:
         else str(value)
 
 
-def run_configs(cfg, task_overrides: Sequence[str], run_dir) -> list[tuple[object, Path, list[str]]]:
+def run_configs(cfg, task_overrides: Sequence[str], run_dir,
+                exclude_keys: Sequence[str] = _EXCLUDED) -> list[tuple[object, Path, list[str]]]:
     """``[(config, directory, overrides)]`` of each run of a ``seeds=[...]`` launch.
 
     Run ``s`` has ``seed`` = its seed, ``seeds = None`` and the ``s``-th entry of each per-run list;
     its overrides are the launch's with ``seeds=...`` replaced by ``seed=<s>`` (and the lists by their
-    entries), and its directory is ``run_dir/<override dirname>``, as a Hydra multirun names it.
+    entries), and its directory is ``run_dir/<override dirname>``, as a Hydra multirun names it (leaving out the
+    overrides whose key is one of ``exclude_keys``, Hydra's ``hydra.job.config.override_dirname.exclude_keys``:
+    an exact key, so ``logger=csv`` is left out and ``logger.backend=csv`` is not).
     """
     seeds = _plain(cfg.seeds)
     given = [o for o in task_overrides if _override_key(o) == "seed"]
@@ -158,7 +161,7 @@ def run_configs(cfg, task_overrides: Sequence[str], run_dir) -> list[tuple[objec
             run_cfg[key] = values[i]
             per.append(f"{key}={_format(values[i])}")
         overrides = base + per
-        shown = sorted(o for o in overrides if _override_key(o).split(".")[0] not in _EXCLUDED)
+        shown = sorted(o for o in overrides if _override_key(o) not in exclude_keys)
         name = run_name("__".join(o.replace("=", "-", 1) for o in shown))
         out.append((run_cfg, Path(run_dir) / name, overrides))
     return out
