@@ -15,14 +15,14 @@ from torchrl_safe.training import build_optimizer, build_target_updater
 OBS, ACT, B, S = 3, 2, 7, 3
 
 
-def _loss(seed, critic, alpha, limit, damping, **critic_cfg):
+def _loss(seed, critic, alpha, limit, damping, loss_class=WCSACLoss, loss_kwargs=None, **critic_cfg):
     torch.manual_seed(seed)
     actor = build_tanh_normal_actor(observation_dim=OBS, action_dim=ACT, action_low=[-1.0] * ACT,
                                     action_high=[1.0] * ACT, hidden_sizes=[8, 8])
     q = build_state_action_critic(OBS, ACT, [8, 8])
     cc = make_cost_critic(critic, OBS, ACT, [8, 8], **critic_cfg)
-    loss = WCSACLoss(actor, q, cc, cost_limit=limit, alpha=alpha, damping_scale=damping, action_dim=ACT,
-                     init_safety_weight=0.3 + seed * 0.1, safety_lr_multiplier=5.0)
+    loss = loss_class(actor, q, cc, cost_limit=limit, alpha=alpha, damping_scale=damping, action_dim=ACT,
+                      init_safety_weight=0.3 + seed * 0.1, safety_lr_multiplier=5.0, **(loss_kwargs or {}))
     return loss
 
 
@@ -36,15 +36,19 @@ def _perturb_targets(loss, seed):
             t.add_(0.05 * torch.randn(t.shape, generator=g))
 
 
-def _batch(seed):
+def _batch(seed, student=False):
     g = torch.Generator().manual_seed(100 + seed)
-    return TensorDict({
+    td = TensorDict({
         "observation": torch.randn(B, OBS, generator=g),
         "action": torch.rand(B, ACT, generator=g) * 2 - 1,
         "next": {"observation": torch.randn(B, OBS, generator=g), "reward": torch.randn(B, 1, generator=g),
                  "cost": torch.rand(B, 1, generator=g), "terminated": torch.rand(B, 1, generator=g) < 0.3,
                  "done": torch.zeros(B, 1, dtype=torch.bool)},
     }, [B])
+    if student:  # what GuideStudentPolicy writes: log pi_guide(a|Xi(s)) and the ratio of eq 5.8
+        td["guide_log_prob"] = -3.0 * torch.rand(B, 1, generator=g)
+        td["importance_ratio"] = 0.1 + 1.9 * torch.rand(B, 1, generator=g)
+    return td
 
 
 class Recorder:
@@ -81,15 +85,56 @@ CASES = {
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_one_update_equals_single_runs(case, monkeypatch):
     critic, cfg = CASES[case]
+    _compare_with_single_runs(critic, cfg, case, monkeypatch)
+
+
+STUDENT_CASES = {  # SaGui's student (DistillationLoss): every regularization, both ratio forms
+    "sagui": ("expected", {"regularization": "sagui"}),
+    "published_in_square": ("expected", {"regularization": "published", "ratio_in_square": True}),
+    "fixreg_gaussian": ("gaussian", {"regularization": "fixreg", "kl_weight": 0.3}),
+    "decreg_clipped": ("expected", {"regularization": "decreg", "kl_weight": 0.5, "decay_updates": 3,
+                                    "guide_log_prob_min": -2.0}),
+    "none": ("expected", {"regularization": "none"}),
+}
+
+
+@pytest.mark.parametrize("case", sorted(STUDENT_CASES))
+def test_one_student_update_equals_single_students(case, monkeypatch):
+    """VectorizedDistillation: the KL-to-guide reward, the entropy weight beta + w and the importance ratios of
+    each run are its own DistillationLoss's (losses, gradients, Adam, Polyak, the decay counter)."""
+    from torchrl_safe.objectives import DistillationLoss, VectorizedDistillation
+
+    critic, kwargs = STUDENT_CASES[case]
+    singles, twins = _compare_with_single_runs(critic, {}, case, monkeypatch, loss_class=DistillationLoss,
+                                               loss_kwargs=kwargs, group_class=VectorizedDistillation,
+                                               extra_keys=("kl_weight", "importance_ratio"))
+    for s in range(S):
+        torch.testing.assert_close(twins[s].kl_weight, singles[s].kl_weight)
+        assert int(twins[s].updates) == int(singles[s].updates)
+
+
+def test_students_that_distil_differently_are_refused():
+    from torchrl_safe.objectives import DistillationLoss, VectorizedDistillation
+
+    a = _loss(0, "expected", 1.0, 0.5, 0.0, DistillationLoss, {"regularization": "sagui"})
+    b = _loss(1, "expected", 1.0, 0.5, 0.0, DistillationLoss, {"regularization": "fixreg", "kl_weight": 0.1})
+    with pytest.raises(ValueError, match="regularization differs"):
+        VectorizedDistillation([a, b], lr=1e-3)
+    with pytest.raises(ValueError, match="this group vectorizes WCSACLoss itself"):
+        VectorizedWCSAC([a], lr=1e-3)
+
+
+def _compare_with_single_runs(critic, cfg, case, monkeypatch, loss_class=WCSACLoss, loss_kwargs=None,
+                              group_class=VectorizedWCSAC, extra_keys=()):
     alphas, limits, dampings = [0.1, 0.5, 1.0], [0.2, 0.5, 1.5], [0.0, 10.0, 3.0]
-    singles = [_loss(s, critic, alphas[s], limits[s], dampings[s], **cfg) for s in range(S)]
-    twins = [_loss(s, critic, alphas[s], limits[s], dampings[s], **cfg) for s in range(S)]
+    singles = [_loss(s, critic, alphas[s], limits[s], dampings[s], loss_class, loss_kwargs, **cfg) for s in range(S)]
+    twins = [_loss(s, critic, alphas[s], limits[s], dampings[s], loss_class, loss_kwargs, **cfg) for s in range(S)]
     tools = [(build_optimizer(loss, 1e-2), build_target_updater(loss, 0.1)) for loss in singles]
     for s in range(S):
         _perturb_targets(singles[s], s)
         _perturb_targets(twins[s], s)
-    group = VectorizedWCSAC(twins, lr=1e-2, tau=0.1)
-    batches = [_batch(s) for s in range(S)]
+    group = group_class(twins, lr=1e-2, tau=0.1)
+    batches = [_batch(s, student=loss_class is not WCSACLoss) for s in range(S)]
 
     # S single runs: forward (recording the noise), backward, fused Adam, Polyak
     draws, outs, grads = [], [], []
@@ -115,7 +160,7 @@ def test_one_update_equals_single_runs(case, monkeypatch):
         return value
 
     out = group(torch.stack(batches), noise)
-    for key in LOSS_KEYS + ("risk", "entropy", "reward_value", "safety_weight", "cost_value"):
+    for key in LOSS_KEYS + ("risk", "entropy", "reward_value", "safety_weight", "cost_value") + tuple(extra_keys):
         single = torch.stack([o[key] for o in outs])
         torch.testing.assert_close(out[key], single.detach(), rtol=1e-5, atol=1e-6, msg=lambda m: f"{case}: {key}: {m}")
     group.optimizer.zero_grad()
@@ -132,6 +177,7 @@ def test_one_update_equals_single_runs(case, monkeypatch):
         assert a.keys() == b.keys()
         for key in a:
             torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-6, msg=f"{case}: run {s} {key}")
+    return singles, twins
 
 
 def test_adam_state_round_trip():

@@ -18,6 +18,7 @@ from torchrl_safe.objectives.soft_update import FusedSoftUpdate
 from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss, huber_quantile_loss
 from torchrl_safe.objectives.wcsac import SACLagLoss, WCSACLoss
 from torchrl_safe.objectives.vectorized import VectorizedWCSAC  # noqa: E402  (imports wcsac)
+from torchrl_safe.objectives.vectorized_distillation import VectorizedDistillation  # noqa: E402
 
 __all__ = [
     "CHAPTER_6_COMMON",
@@ -36,6 +37,7 @@ __all__ = [
     "PPOLagLoss",
     "QuantileCostLoss",
     "SACLagLoss",
+    "VectorizedDistillation",
     "VectorizedWCSAC",
     "WCSACLoss",
     "conjugate_gradient",

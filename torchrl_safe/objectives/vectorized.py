@@ -29,7 +29,9 @@ Supported: the library's networks on their tensor-level paths (a tanh-Gaussian M
 critics, :class:`~torchrl_safe.objectives.ExpectedCostLoss`,
 :class:`~torchrl_safe.objectives.GaussianCostLoss`, :class:`~torchrl_safe.objectives.QuantileCostLoss`
 with a linear head), mean reduction, no masks or sample weights (what the recipes use). Anything else
-is refused when the group is built, naming what is not supported.
+is refused when the group is built, naming what is not supported. SaGui's student (``DistillationLoss``: the
+KL-to-guide reward, the importance ratios) is :class:`~torchrl_safe.objectives.VectorizedDistillation`, which
+fills this class's hooks (``_reward``, ``_target_entropy_weight``, ``_row_weights``).
 
 Device-agnostic: the stacked tensors live where the losses' parameters are (``.to(device)`` moves them);
 ``write_back`` copies them into the per-run modules (for collection, checkpoints, ``policy.pt``).
@@ -135,6 +137,8 @@ class VectorizedWCSAC(nn.Module):
 
     generators: list[torch.Generator] | None = None
     """One generator per run for every random draw of the group (see the module docstring), or None."""
+    loss_class = WCSACLoss
+    """The per-run loss type this group computes (exactly this type: its hooks are the group's)."""
 
     def __init__(self, losses: Sequence[WCSACLoss], lr: float, tau: float = 0.005):
         super().__init__()
@@ -143,9 +147,10 @@ class VectorizedWCSAC(nn.Module):
         self.num_runs = len(losses)
         first = losses[0]
         for i, loss in enumerate(losses):
-            _check(type(loss) is WCSACLoss,
-                   f"run {i} is a {type(loss).__name__}; only WCSACLoss itself (not a subclass with its own hooks, "
-                   "e.g. SaGui's student) is vectorized.")
+            _check(type(loss) is self.loss_class,
+                   f"run {i} is a {type(loss).__name__}; this group vectorizes {self.loss_class.__name__} itself "
+                   "(a subclass with its own hooks needs its own group, e.g. VectorizedDistillation for SaGui's "
+                   "student).")
             _check(loss._fast_actor is not None and loss._fast_q is not None,
                    f"run {i}'s actor or reward critic is not on the tensor-level path (a tanh-Gaussian MLP actor "
                    "and MLP critics from torchrl_safe.modules are needed).")
@@ -246,7 +251,8 @@ class VectorizedWCSAC(nn.Module):
         self.losses = losses  # the per-run modules (a plain list: not submodules, their state is theirs)
         self._keys = first.tensor_keys
         k, obs = self._keys, first._fast_actor.in_key
-        self.in_keys = [obs, k.action, ("next", obs), ("next", k.reward), ("next", k.terminated), ("next", k.cost)]
+        self.in_keys = [obs, k.action, ("next", obs), ("next", k.reward), ("next", k.terminated), ("next", k.cost),
+                        *self._extra_in_keys(first)]
         """The batch entries :meth:`forward` reads."""
         _check(set(self._q_in_keys) == {obs, k.action} and len(self._q_in_keys) == 2,
                f"the reward critic reads {self._q_in_keys}; the vectorized path needs the actor's input {obs!r} "
@@ -405,7 +411,6 @@ class VectorizedWCSAC(nn.Module):
                    f"expected the {len(self.in_keys)} entries {self.in_keys}, each [S={S}, B, ...].")
             return tuple((x.to(param.device, param.dtype) if x.is_floating_point() else x.to(param.device))
                          .reshape(S, x.shape[1], -1) for x in td)
-        nxt = td.get("next")
         _check(td.batch_size[0] == S and td.batch_dims == 2,
                f"expected a batch [S={S}, B], got {tuple(td.batch_size)}.")
 
@@ -413,31 +418,52 @@ class VectorizedWCSAC(nn.Module):
             x = x.reshape(S, td.batch_size[1], -1)
             return x.to(param.device, param.dtype) if x.is_floating_point() else x.to(param.device)
 
-        obs_key = self.losses[0]._fast_actor.in_key
-        return (col(td.get(obs_key)), col(td.get(k.action)), col(nxt.get(obs_key)), col(nxt.get(k.reward)),
-                col(nxt.get(k.terminated)), col(nxt.get(k.cost)))
+        return tuple(col(td.get(key)) for key in self.in_keys)
+
+    # -- hooks of a subclass's loss (SaGui's student: VectorizedDistillation) ------------------------
+    def _extra_in_keys(self, first) -> list:
+        """Batch entries read after the six of every run (given to the hooks below as ``extra``)."""
+        return []
+
+    def _reward(self, reward: torch.Tensor, extra: tuple) -> torch.Tensor:
+        """The reward ``[S, n, 1]`` of the reward critics' target (``WCSACLoss._reward``)."""
+        return reward
+
+    def _target_entropy_weight(self, beta: torch.Tensor) -> torch.Tensor:
+        """The entropy weight ``[S, 1, 1]`` of the critic target and the actor loss (``WCSACLoss``'s hook)."""
+        return beta
+
+    def _row_weights(self, extra: tuple) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """Per-row weights ``[S, n]`` of the actor rows and of the critic rows (``sample_weight``), or None."""
+        return None, None
+
+    def _extra_stats(self, out: dict, extra: tuple) -> None:
+        """Add the subclass's statistics ``[S]`` to ``out``."""
 
     def forward(self, td, noise: Noise | None = None) -> dict:
         """Per-run losses ``[S]`` (``loss_*`` of ``WCSACLoss``) and statistics, on a ``[S, B]`` batch (a TensorDict,
         or the tuple of the :attr:`in_keys` entries)."""
         noise = noise or self._noise
-        obs, act, next_obs, reward, term, cost = self._batch(td)
+        obs, act, next_obs, reward, term, cost, *extra = self._batch(td)
         S, n = obs.shape[:2]
         beta_raw = self.entropy_weight  # [S]
-        beta = beta_raw.detach().view(S, 1, 1)
+        beta = self._target_entropy_weight(beta_raw.detach().view(S, 1, 1))
         omega = self.safety_weight.detach()  # [S, M]
         not_done = (~term.bool()).to(obs.dtype)
         a_dim = act.shape[-1]
+        actor_weight, critic_weight = self._row_weights(extra)
         with torch.no_grad():
             next_action, next_log_prob = self._actor_sample(next_obs, noise("next_action", (S, n, a_dim), obs))
             next_q = self._q(self.target_q_params, self._q_inputs(next_obs, next_action)).min(1).values
-            target = reward + self.gamma * not_done * (next_q - beta * next_log_prob)
+            target = self._reward(reward, extra) + self.gamma * not_done * (next_q - beta * next_log_prob)
         q = self._q(self._plist(self._q_slots), self._q_inputs(obs, act))  # [S, E, n, 1]
         error = q - target.unsqueeze(1)
         qvalue_rows = self.distance(error).sum(1).reshape(S, n)
         action, log_prob = self._actor_sample(obs, noise("action", (S, n, a_dim), obs))
         cost_rows, risk_buffer, risk_pi, stats = self._cost_terms(
-            obs, act, next_obs, next_action, cost, not_done, action, noise)
+            obs, act, next_obs, next_action, cost, not_done, action, noise, critic_weight)
+        if critic_weight is not None:
+            qvalue_rows, cost_rows = qvalue_rows * critic_weight, cost_rows * critic_weight
         q_pi = self._q(self._plist(self._q_slots, detach=True), self._q_inputs(obs, action)).min(1).values
         with torch.no_grad():
             slack_rows = self.cost_limit.unsqueeze(1) - risk_buffer  # [S, n, M]
@@ -447,8 +473,11 @@ class VectorizedWCSAC(nn.Module):
         actor_rows = beta * log_prob - q_pi + penalty
         entropy_rows = -(beta_raw.view(S, 1, 1) * (log_prob.detach() + self.target_entropy.view(S, 1, 1)))
         safety_rows = (self.safety_weight.unsqueeze(1) * slack_rows).sum(-1)
+        actor_rows = actor_rows.reshape(S, n)
+        if actor_weight is not None:
+            actor_rows = actor_rows * actor_weight
         out = {
-            "loss_actor": actor_rows.reshape(S, n).mean(1),
+            "loss_actor": actor_rows.mean(1),
             "loss_qvalue": qvalue_rows.mean(1),
             "loss_cost": cost_rows.mean(1),
             "loss_entropy": entropy_rows.reshape(S, n).mean(1),
@@ -461,9 +490,12 @@ class VectorizedWCSAC(nn.Module):
             "reward_value": q.detach().mean((1, 2, 3)),
         }
         out.update(stats)
+        self._extra_stats(out, extra)
         return out
 
-    def _cost_terms(self, obs, act, next_obs, next_action, cost, not_done, action, noise):
+    def _cost_terms(self, obs, act, next_obs, next_action, cost, not_done, action, noise, weight=None):
+        """The cost critic's rows ``[S, n]`` (unweighted), the risks at the buffer and policy actions and its
+        statistics (the Gaussian critic's two error terms weighted by ``weight`` as ``WCSACLoss`` weights them)."""
         S, n = obs.shape[:2]
         p = self._plist(self._c_slots)
         pt = self.target_c_params
@@ -497,7 +529,9 @@ class VectorizedWCSAC(nn.Module):
                 return m + coef * v.clamp_min(1e-12).sqrt()
 
             pi_mean, pi_var = self._c_fn(self._plist(self._c_slots, True), obs, action)
-            stats = {"cost_mean_error": loss_mean.detach().mean(1), "cost_variance_error": loss_var.detach().mean(1),
+            w = 1.0 if weight is None else weight
+            stats = {"cost_mean_error": (loss_mean.detach() * w).mean(1),
+                     "cost_variance_error": (loss_var.detach() * w).mean(1),
                      "cost_value": mean.detach().mean((1, 2)), "cost_variance": var.detach().mean((1, 2)),
                      "cost_target": target_mean.mean((1, 2))}
             return loss_mean + loss_var, cvar(mean.detach(), var.detach()), cvar(pi_mean, pi_var), stats
