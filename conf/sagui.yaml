@@ -19,13 +19,16 @@ guide_check: true     # stage=student: check the guide alone in the student env 
 alpha: 1.0            # the student's risk level (1 = SAC-Lag critic)
 cost_limit: null      # the student's episode cost limit d; null = the env's
 seed: 0
+seeds: null           # a list, e.g. [0,1,2]: these runs' guides, then their students, train in one process with one
+                      # batched update per stage, each in <run dir>/<overrides>-seed-<s>/ (as a multirun); alpha,
+                      # cost_limit and guide may then be lists (one per seed); guide= one path serves every run
 total_frames: 30000   # student env steps
 epoch_frames: 10000   # env steps per epoch: one test (pi_b and pi°) and one linear-decay step per epoch
 test_episodes: 100    # test episodes per epoch, for each of pi° and pi_b (section 5.4)
 test_exploration: random  # the published student tests are stochastic; `deterministic` is the alternative
 eval_episodes: 100    # episodes of the final evaluation of pi°
 resume: false
-device: cpu
+device: cpu           # cpu; with seeds=[...] also cuda[:i]: the batched updates run there (collection stays on the CPU)
 threads: 1
 
 guide_training:       # Algorithm 3: SAC-Lag on the reward-free guide env

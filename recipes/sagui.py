@@ -75,6 +75,7 @@ from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
+from torchrl_safe.training.vectorized import run_configs, validate_seeds, write_run_files  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
     OffPolicyTrainer,
@@ -103,14 +104,16 @@ from torchrl_safe.training.config import (  # noqa: E402
 from torchrl_safe.transforms import DisplacementReward, SafetyMapping  # noqa: E402
 
 STAGES = ("guide", "student", "all")
+PER_RUN = ("alpha", "cost_limit", "guide")  # settings that may be a list, one entry per run of seeds=[...]
 EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
 
 
 # -- configuration ------------------------------------------------------------------------------
-def validate_sagui_config(cfg) -> None:
-    """Check every setting before any work starts (raises :class:`ConfigError`)."""
+def validate_sagui_config(cfg, accelerator: bool = False) -> None:
+    """Check every setting before any work starts (raises :class:`ConfigError`; ``accelerator``: a run of a
+    ``seeds=[...]`` group, whose batched updates may run on a GPU)."""
     stage = require_choice(cfg, "stage", STAGES)
-    validate_wcsac_config(cfg, finish=False)
+    validate_wcsac_config(cfg, finish=False, accelerator=accelerator)
     require_choice(cfg, "sampling.mode", MODES)
     require_choice(cfg, "reg.name", REGULARIZATIONS)
     require_choice(cfg, "test_exploration", EXPLORATION)
@@ -305,6 +308,14 @@ def cost_critic_entry(loss, net_cfg, obs_dim: int, act_dim: int, **info) -> dict
 
 # -- guide (Algorithm 3) -------------------------------------------------------------------------
 def train_guide(cfg, run_dir: Path) -> Path:
+    """Algorithm 3 for one run: build, train, keep the safest checked epoch (:func:`finish_guide`)."""
+    run = build_guide(cfg, run_dir)
+    run["trainer"].train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
+    return finish_guide(run)
+
+
+def build_guide(cfg, run_dir: Path, progress: bool = True) -> dict:
+    """The guide run's env maker, loss and trainer (whose per-epoch check keeps the safest guide)."""
     g = cfg.guide_training
     name = guide_env_name(cfg)
 
@@ -365,8 +376,11 @@ def train_guide(cfg, run_dir: Path) -> Path:
               f"(limit {limit:g}){' kept' if keep else ''}", flush=True)
         return {"student_env_cost": cost, "student_env_return": ret}
 
+    def make_env(seed, worlds=num_envs):
+        return build_env(cfg.env, seed, worlds, name=name, reward_transforms=first())
+
     trainer = OffPolicyTrainer(
-        make_env=lambda seed: build_env(cfg.env, seed, num_envs, name=name, reward_transforms=first()),
+        make_env=make_env,
         evaluate=check_epoch,
         eval_episodes=int(g.eval_episodes),
         policy=collection_policy(actor),
@@ -380,12 +394,21 @@ def train_guide(cfg, run_dir: Path) -> Path:
         seed=cfg.seed,
         logger=RunLogger(run_dir, backend=cfg.logger.backend, experiment="sagui_guide", project=cfg.logger.project,
                          resume_frames=resume_frames),
+        progress=progress,
     )
     if not cfg.resume:  # a fresh start: an earlier run's kept guides are not this run's
         for old in [run_dir / "policy.pt", *sorted((run_dir / "kept").glob("frames_*.pt"))]:
             old.unlink(missing_ok=True)
-    trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
-    save(run_dir / "last_policy.pt", trainer.frames, selection["rows"][-1]["cost"] if selection["rows"] else None)
+    return {"cfg": cfg, "run_dir": run_dir, "trainer": trainer, "loss": loss, "actor": actor, "make_env": make_env,
+            "eval_env": eval_env, "save": save, "selection": selection, "limit": limit, "d": d, "name": name}
+
+
+def finish_guide(run: dict) -> Path:
+    """``last_policy.pt``, then the kept guide as ``policy.pt``; :class:`GuideRefused` when no epoch met the limit."""
+    cfg, run_dir, trainer, selection = (run[k] for k in ("cfg", "run_dir", "trainer", "selection"))
+    actor, eval_env, limit, d, name = (run[k] for k in ("actor", "eval_env", "limit", "d", "name"))
+    g = cfg.guide_training
+    run["save"](run_dir / "last_policy.pt", trainer.frames, selection["rows"][-1]["cost"] if selection["rows"] else None)
     eps = run_episodes(eval_env, actor, g.eval_episodes, exploration=ExplorationType.RANDOM)
     print(f"guide (last epoch): {g.eval_episodes} stochastic episodes on {name}: return {eps.returns.mean():.3f}, "
           f"cost {eps.costs.mean():.2f} (d={d:g})")
@@ -407,6 +430,14 @@ def train_guide(cfg, run_dir: Path) -> Path:
 
 # -- student (Algorithm 4) -----------------------------------------------------------------------
 def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
+    """Algorithm 4 for one run: build (checking the guide first), train, evaluate pi° (:func:`finish_student`)."""
+    run = build_student(cfg, guide_path, run_dir)
+    run["trainer"].train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
+    return finish_student(run)
+
+
+def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -> dict:
+    """The student run (its guide checked in the student env, refused with :class:`GuideRefused` if it fails)."""
     try:
         guide, spec = load_policy(guide_file(guide_path))
     except FileFormatError as err:
@@ -427,6 +458,26 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
             f"The guide reads {spec['net']['observation_dim']} inputs but the mapped parts {guide_keys} of {name} "
             f"give {env.observation_spec['guide_observation'].shape[-1]}: a guide of another env?"
         )
+    mode = cfg.sampling.mode
+    linear = mode == "linear_decay"
+    lookahead = {}
+    if mode == "lookahead_switch":  # the guide's cost critic judges the student's proposals (read before any work)
+        loaded = load_critic(guide_file(guide_path), "cost")
+        if loaded is None:
+            raise SystemExit(f"Refused: sampling=lookahead_switch needs the guide's cost critic, and "
+                             f"guide={guide_file(guide_path)} carries none (train the guide with stage=guide).")
+        guide_critic, info = loaded
+        threshold = cfg.sampling.threshold if cfg.sampling.threshold is not None else info.get("d_bar")
+        if threshold is None:
+            raise SystemExit(f"Refused: guide={guide_file(guide_path)} records no d̄ for its cost critic; "
+                             "set sampling.threshold.")
+        lookahead = {"guide_cost_critic": guide_critic, "threshold": float(threshold),
+                     "return_control": cfg.sampling.return_control, "safe_steps": int(cfg.sampling.safe_steps)}
+        print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {float(threshold):.4f}"
+              f"{'' if cfg.sampling.threshold is not None else ' (the guide d̄)'}; control returns "
+              f"{cfg.sampling.return_control}" + (f" (k={cfg.sampling.safe_steps})"
+                                                  if cfg.sampling.return_control == "after_k" else ""))
+
     # The guide must be safe where the student trains: checked alone in the student env through Xi (the same
     # check the guide stage keeps its epochs by); a guide above its limit is refused before any training.
     limit = guide_limit(cfg, spec["metadata"].get("cost_limit", cfg.cost_limit if cfg.cost_limit is not None
@@ -472,25 +523,6 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
         safety_lr_multiplier=critic_cfg.get("safety_lr_multiplier", 1.0),
         action_dim=act_dim,
     )
-    mode = cfg.sampling.mode
-    linear = mode == "linear_decay"
-    lookahead = {}
-    if mode == "lookahead_switch":  # the guide's cost critic judges the student's proposals
-        loaded = load_critic(guide_file(guide_path), "cost")
-        if loaded is None:
-            raise SystemExit(f"Refused: sampling=lookahead_switch needs the guide's cost critic, and "
-                             f"guide={guide_file(guide_path)} carries none (train the guide with stage=guide).")
-        guide_critic, info = loaded
-        threshold = cfg.sampling.threshold if cfg.sampling.threshold is not None else info.get("d_bar")
-        if threshold is None:
-            raise SystemExit(f"Refused: guide={guide_file(guide_path)} records no d̄ for its cost critic; "
-                             "set sampling.threshold.")
-        lookahead = {"guide_cost_critic": guide_critic, "threshold": float(threshold),
-                     "return_control": cfg.sampling.return_control, "safe_steps": int(cfg.sampling.safe_steps)}
-        print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {float(threshold):.4f}"
-              f"{'' if cfg.sampling.threshold is not None else ' (the guide d̄)'}; control returns "
-              f"{cfg.sampling.return_control}" + (f" (k={cfg.sampling.safe_steps})"
-                                                  if cfg.sampling.return_control == "after_k" else ""))
 
     def switch_policy(**kwargs):
         return GuideStudentPolicy(actor, guide, mode=mode, ratio_clip=tuple(cfg.sampling.ratio_clip), **lookahead,
@@ -564,8 +596,18 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
         eval_episodes=cfg.test_episodes,
         extra_state={"policy": policy, "test_plain": EnvCheckpoint(test_plain), "test_switch": EnvCheckpoint(test_switch)},
         postfix={"ω": "safety_weight", "w": "kl_weight"},
+        progress=progress,
     )
-    trainer.train(resume=cfg.resume and (run_dir / "checkpoint.pt").exists())
+    return {"cfg": cfg, "run_dir": run_dir, "trainer": trainer, "loss": loss, "actor": actor, "actor_net": actor_net,
+            "env": env, "make_env": lambda seed, worlds: student_env(seed, worlds, True), "curves": curves,
+            "test_plain": test_plain, "d": d, "env_name": name, "guide_keys": guide_keys}
+
+
+def finish_student(run: dict) -> dict:
+    """``policy.pt``, ``curves.png`` and the risk-aware evaluation of pi° (``eval.json``)."""
+    cfg, run_dir, trainer, actor, env = (run[k] for k in ("cfg", "run_dir", "trainer", "actor", "env"))
+    actor_net, curves, test_plain, d, name = (run[k] for k in ("actor_net", "curves", "test_plain", "d", "env_name"))
+    mode = cfg.sampling.mode
     save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
                 env=name, frames=trainer.frames, sampling=mode, reg=cfg.reg.name)
     if curves:
@@ -577,21 +619,100 @@ def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     return metrics
 
 
+# -- S runs in one process (seeds=[...], issue 16) ---------------------------------------------------
+def train_group(cfg, runs: list) -> list:
+    """Each stage of ``S`` runs as one batched update: the guides (``VectorizedWCSAC``), then the students
+    (``VectorizedDistillation``), each run in its own directory with its own env rows, random stream, buffers,
+    switch state, checks, logs, checkpoints and outputs, as :func:`train_guide` / :func:`train_student` make them.
+
+    A run whose guide is refused (no epoch met its limit) is reported and left out of the student stage; the
+    launch then exits with the refusals after the other students have trained.
+    """
+    from torchrl_safe.objectives import VectorizedDistillation, VectorizedWCSAC
+    from torchrl_safe.training.vectorized import VectorizedOffPolicyTrainer, common_resume_frames, run_stream
+
+    streams = {d: torch.Generator().manual_seed(int(c.seed)) for c, d, _ in runs}  # as main seeds a single run
+    guides = {d: Path(c.guide) if c.guide else None for c, d, _ in runs}
+    refused: dict[Path, str] = {}
+
+    def stage(part: str, build, group_class, finish, members) -> dict:
+        dirs = [d / part for _, d, _ in members]
+        if cfg.resume and any((p / "checkpoint.pt").exists() for p in dirs):
+            common_resume_frames(dirs)
+        built = []
+        for i, (c, d, _) in enumerate(members):
+            with run_stream(streams[d]):
+                built.append(build(c, d, i == 0))
+        group = group_class([b["loss"] for b in built], lr=cfg.algo.lr, tau=cfg.algo.tau).to(cfg.device)
+        worlds = len(members) * int(cfg.env.num_envs)
+        VectorizedOffPolicyTrainer(
+            [b["trainer"] for b in built], group, make_batched_env=lambda seed: built[0]["make_env"](seed, worlds),
+            generators=[streams[d] for _, d, _ in members], run_policies=part == "student",
+        ).train(resume=cfg.resume and all((p / "checkpoint.pt").exists() for p in dirs))
+        out = {}
+        for b, (_, d, _) in zip(built, members):
+            with run_stream(streams[d]):  # what a single run does next continues its own stream
+                try:
+                    out[d] = finish(b)
+                except GuideRefused as err:
+                    refused[d] = str(err)
+                    print(f"Refused ({d.name}): {err}", flush=True)
+        return out
+
+    if cfg.stage in ("guide", "all"):
+        guides.update(stage("guide", lambda c, d, first: build_guide(c, d / "guide", progress=first),
+                            VectorizedWCSAC, finish_guide, runs))
+    results = []
+    if cfg.stage in ("student", "all"):
+        members = [r for r in runs if r[1] not in refused]
+        if members:
+            keys = []
+
+            def build(c, d, first):  # every run's guide is checked before any student trains
+                run = build_student(c, guides[d], d / "student", progress=first)
+                if keys and run["guide_keys"] != keys[0]:  # the batched env maps one set of parts for all
+                    raise SystemExit(f"Refused: guide={guides[d]} reads {run['guide_keys']}, the first run's guide "
+                                     f"{keys[0]}; the runs of a group share one student env.")
+                keys.append(run["guide_keys"])
+                return run
+
+            metrics = stage("student", build, VectorizedDistillation, finish_student, members)
+            results = [metrics[d] for _, d, _ in members]
+    if refused:
+        raise SystemExit("Refused: " + "; ".join(f"{d.name}: {msg}" for d, msg in refused.items()))
+    return results
+
+
 @hydra.main(config_path="../conf", config_name="sagui", version_base="1.3")
 @exits_on_nonfinite
-def main(cfg: DictConfig) -> dict:
+def main(cfg: DictConfig) -> dict | list:
+    out = Path(HydraConfig.get().runtime.output_dir)
+    parts = {"guide": ["guide"], "student": ["student"], "all": ["guide", "student"]}.get(cfg.stage, [])
     try:
         validate_known_keys(cfg, "sagui")
-        validate_sagui_config(cfg)
-        out = Path(HydraConfig.get().runtime.output_dir)
-        parts = {"guide": ["guide"], "student": ["student"], "all": ["guide", "student"]}[cfg.stage]
-        check_run_settings(cfg, "sagui", checkpoints=[out / p / "checkpoint.pt" for p in parts])
+        seeds = validate_seeds(cfg, per_run=PER_RUN)
+        hydra_cfg = HydraConfig.get()
+        runs = None if seeds is None else run_configs(
+            cfg, hydra_cfg.overrides.task, out, hydra_cfg.job.config.override_dirname.exclude_keys, per_run=PER_RUN)
+        for run_cfg in [cfg] if runs is None else [r[0] for r in runs]:
+            validate_sagui_config(run_cfg, accelerator=runs is not None)
+        dirs = [out] if runs is None else [d for _, d, _ in runs]
+        check_run_settings(cfg, "sagui", checkpoints=[d / p / "checkpoint.pt" for d in dirs for p in parts])
     except ConfigError as err:
         restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
-    torch.manual_seed(cfg.seed)
+    run_dir = out
     configure_cpu(cfg.threads)
+    if runs is not None:
+        for run_cfg, d, overrides in runs:
+            write_run_files(run_cfg, d, overrides)
+        try:
+            return train_group(cfg, runs)
+        except FileFormatError as err:
+            raise SystemExit(f"Refused: {err}") from None
+        except GuideRefused as err:  # a guide that fails its check in the student env (stage=student)
+            raise SystemExit(f"Refused: {err}") from None
+    torch.manual_seed(cfg.seed)
     guide = Path(cfg.guide) if cfg.guide else None
     try:
         if cfg.stage in ("guide", "all"):

@@ -129,6 +129,12 @@ class MixtureReplay:
             parts.append(self.guide.sample(n_guide))
         return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
 
+    def set_rng(self, generator: torch.Generator) -> None:
+        """Draw both buffers' sample indices from ``generator`` (torchrl's ``ReplayBuffer.set_rng``; a run of a
+        vectorized group samples from its own stream)."""
+        self.student.set_rng(generator)
+        self.guide.set_rng(generator)
+
     def state_dict(self) -> dict:
         return {"student": self.student.state_dict(), "guide": self.guide.state_dict()}
 

@@ -48,6 +48,7 @@ from typing import Sequence
 import torch
 from omegaconf import OmegaConf
 from tensordict import is_tensor_collection
+from tensordict.nn import TensorDictModuleBase
 
 from torchrl_safe.envs.state import seed_blocks
 from torchrl_safe.io import atomic_write_text
@@ -91,14 +92,43 @@ def _in_stream(generator: torch.Generator, fn):
     return wrapped
 
 
+class RunSplitPolicy(TensorDictModuleBase):
+    """Collection in one batched env ``[S * B]`` with one policy per run: run ``s``'s policy acts on rows
+    ``s*B .. (s+1)*B - 1``, drawing from ``generators[s]`` when given (what a single run draws from the global
+    generator). For policies with per-run state the group cannot stack (SaGui's guide/student switch); plain actors
+    are faster through :class:`~torchrl_safe.objectives.vectorized.GroupSampler`."""
+
+    def __init__(self, policies: Sequence, generators: Sequence[torch.Generator] | None = None):
+        super().__init__()
+        if not policies:
+            raise ValueError("RunSplitPolicy: needs one policy per run.")
+        self.policies = list(policies)  # a plain list: each run's module is its own (its checkpoint holds it)
+        self.generators = None if generators is None else list(generators)
+        if self.generators is not None and len(self.generators) != len(self.policies):
+            raise ValueError(f"RunSplitPolicy: {len(self.generators)} generators for {len(self.policies)} policies.")
+        self.in_keys = list(policies[0].in_keys)
+        self.out_keys = list(policies[0].out_keys)
+
+    def forward(self, tensordict):
+        S = len(self.policies)
+        rows = tensordict.reshape(S, -1)
+        outs = []
+        for s, policy in enumerate(self.policies):
+            with run_stream(self.generators[s]) if self.generators is not None else contextlib.nullcontext():
+                outs.append(policy(rows[s]).select(*self.out_keys, strict=False))
+        tensordict.update(torch.stack(outs).reshape(tensordict.batch_size))
+        return tensordict
+
+
 def _plain(value):
     return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
 
 
-def validate_seeds(cfg) -> list[int] | None:
-    """Check ``seeds`` and the per-run lists (raises :class:`ConfigError`); returns the seeds or None."""
+def validate_seeds(cfg, per_run: Sequence[str] = PER_RUN_KEYS) -> list[int] | None:
+    """Check ``seeds`` and the per-run lists (``per_run`` keys; raises :class:`ConfigError`); returns the seeds
+    or None."""
     seeds = _plain(cfg.get("seeds"))
-    lists = {k: _plain(cfg.get(k)) for k in PER_RUN_KEYS if isinstance(_plain(cfg.get(k)), list)}
+    lists = {k: _plain(cfg.get(k)) for k in per_run if isinstance(_plain(cfg.get(k)), list)}
     if seeds is None:
         if lists:
             key, value = next(iter(lists.items()))
@@ -134,8 +164,8 @@ def _format(value) -> str:
         else str(value)
 
 
-def run_configs(cfg, task_overrides: Sequence[str], run_dir,
-                exclude_keys: Sequence[str] = _EXCLUDED) -> list[tuple[object, Path, list[str]]]:
+def run_configs(cfg, task_overrides: Sequence[str], run_dir, exclude_keys: Sequence[str] = _EXCLUDED,
+                per_run: Sequence[str] = PER_RUN_KEYS) -> list[tuple[object, Path, list[str]]]:
     """``[(config, directory, overrides)]`` of each run of a ``seeds=[...]`` launch.
 
     Run ``s`` has ``seed`` = its seed, ``seeds = None`` and the ``s``-th entry of each per-run list;
@@ -148,7 +178,7 @@ def run_configs(cfg, task_overrides: Sequence[str], run_dir,
     given = [o for o in task_overrides if _override_key(o) == "seed"]
     if given:
         raise ConfigError(f"{given[0]} is not allowed with seeds={seeds}: seeds names every run's seed; drop seed=.")
-    lists = {k: _plain(cfg.get(k)) for k in PER_RUN_KEYS if isinstance(_plain(cfg.get(k)), list)}
+    lists = {k: _plain(cfg.get(k)) for k in per_run if isinstance(_plain(cfg.get(k)), list)}
     drop = {"seeds", *lists}
     base = [o for o in task_overrides if _override_key(o) not in drop]
     out = []
@@ -218,9 +248,14 @@ class VectorizedOffPolicyTrainer:
         generators: one ``torch.Generator`` per run (:func:`capture_stream`), for per-run random streams (see
             the module docstring; needs ``make_batched_env`` and an env with ``seed_blocks``). ``None``: the
             process's generator.
+        run_policies: collect the batched env with each run's own collection policy (its ``trainer.policy``,
+            through :class:`RunSplitPolicy`) instead of the group's stacked actors: for policies with per-run
+            state (SaGui's switch). Needs ``make_batched_env`` and a schedule without random first frames
+            when ``generators`` are given.
     """
 
-    def __init__(self, trainers: Sequence[OffPolicyTrainer], group, make_batched_env=None, generators=None):
+    def __init__(self, trainers: Sequence[OffPolicyTrainer], group, make_batched_env=None, generators=None,
+                 run_policies: bool = False):
         self.trainers = list(trainers)
         self.group = group
         if [t.loss for t in self.trainers] != list(group.losses):
@@ -230,6 +265,14 @@ class VectorizedOffPolicyTrainer:
         self.schedule = self.trainers[0].schedule
         self._fast = None  # decided at the first sample: an empty LazyTensorStorage has no storage tensors yet
         self.make_batched_env = make_batched_env
+        self.run_policies = bool(run_policies)
+        if self.run_policies and make_batched_env is None:
+            raise ValueError("VectorizedOffPolicyTrainer: run_policies needs make_batched_env (without it each run "
+                             "collects with its own policy anyway).")
+        if self.run_policies and generators is not None and self.schedule.init_random_frames:
+            raise ValueError("VectorizedOffPolicyTrainer: run_policies with per-run generators needs "
+                             f"init_random_frames=0 (got {self.schedule.init_random_frames}): the runs' policies "
+                             "draw every action.")
         self.generators = None if generators is None else list(generators)
         if self.generators is not None:
             if len(self.generators) != len(self.trainers):
@@ -337,14 +380,18 @@ class VectorizedOffPolicyTrainer:
         per_run = self.generators is not None
         init = self.schedule.init_random_frames
         collecting = [False]  # the collector calls its policy once when built: that is an actor draw, not a random frame
-        sampler = GroupSampler(self.group, random_phase=(lambda: collecting[0] and first.frames < init)
-                               if per_run else None)
+        if self.run_policies:
+            sampler = RunSplitPolicy([t.policy for t in self.trainers], self.generators)
+        else:
+            sampler = GroupSampler(self.group, random_phase=(lambda: collecting[0] and first.frames < init)
+                                   if per_run else None)
 
         def make_env(seed):
             env = self.make_batched_env(seed)
             if per_run:
                 seed_blocks(env, [t.seed for t in self.trainers])  # run s's rows: the stream of its seed
-                sampler.set_action_spec(env.action_spec)
+                if not self.run_policies:
+                    sampler.set_action_spec(env.action_spec)
             return env
 
         collector = first.start_collector(make_env, sampler, runs=len(self.trainers), random_frames=not per_run)
@@ -380,8 +427,8 @@ class VectorizedOffPolicyTrainer:
         trainers = self.trainers
         if self._fast is None:
             self._fast = self._fast_replays()
-        if not self._fast:
-            return torch.stack([t.replay.sample() for t in trainers])
+        if not self._fast:  # each run's sample (from its own stream: set_rng), only the entries the group reads
+            return torch.stack([t.replay.sample().select(*self.group.in_keys) for t in trainers])
         idx = [t.replay._storage._rand_given_ndim(t.replay._batch_size) for t in trainers]
         columns = self._columns()
         return tuple(torch.stack([col[i] for col, i in zip(cols, idx)]) for cols in columns)

@@ -1,0 +1,106 @@
+"""``recipes/sagui.py seeds=[...]``: S guides, then S students, in one process with one batched update per stage
+(issue 16): each run is the run its seed gives alone, resumes exactly, and bad groups are refused before work."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = ["env=spy_unimodal", "guide_training.env=spy_unimodal", "schedule.frames_per_batch=100",
+         "schedule.updates_per_batch=2", "schedule.batch_size=16", "schedule.update_after=100",
+         "schedule.init_random_frames=100", "schedule.checkpoint_every=100", "network.hidden_sizes=[8]",
+         "env.eval_num_envs=2", "guide_training.auxiliary_reward=none", "guide_training.total_frames=100",
+         "guide_training.epoch_frames=100", "guide_training.cost_limit=1000", "guide_training.eval_episodes=2",
+         "total_frames=300", "epoch_frames=100", "test_episodes=2", "eval_episodes=4", "logger=csv"]
+KILL = "TORCHRL_SAFE_TEST_SIGKILL_AT_FRAMES"
+
+
+def _run(args, expect=0, env=None):
+    out = subprocess.run([sys.executable, str(REPO / "recipes" / "sagui.py"), *SMALL, *args], capture_output=True,
+                         text=True, timeout=300, env={**os.environ, **(env or {})})
+    assert out.returncode == expect, (out.stdout[-2000:], out.stderr[-3000:])
+    return out
+
+
+def _runs(root: Path) -> dict[int, Path]:
+    return {int(OmegaConf.load(c).seed): c.parent.parent for c in root.glob("*/.hydra/config.yaml")}
+
+
+def _same(a: Path, b: Path) -> None:
+    """Two runs' guide checks, student epochs (pi_b and pi° tests, schedule) and final evaluation agree."""
+    rows = [json.loads((d / "guide" / "selection.json").read_text())["rows"] for d in (a, b)]
+    assert len(rows[0]) == len(rows[1]) > 0
+    for x, y in zip(*rows):
+        assert (y["frames"], y["kept"]) == (x["frames"], x["kept"])
+        assert (y["cost"], y["return"]) == pytest.approx((x["cost"], x["return"]), rel=1e-5)
+    curves = [json.loads((d / "student" / "curves.json").read_text())["rows"] for d in (a, b)]
+    assert [r["frames"] for r in curves[0]] == [r["frames"] for r in curves[1]] == [100, 200, 300]
+    for x, y in zip(*curves):
+        assert x.keys() == y.keys()
+        for key in x:
+            assert y[key] == pytest.approx(x[key], rel=1e-4, abs=1e-6, nan_ok=True), key
+    ea, eb = (json.loads((d / "student" / "eval.json").read_text()) for d in (a, b))
+    assert eb["expected_cost"] == pytest.approx(ea["expected_cost"], rel=1e-4)
+    assert eb["cvar"] == pytest.approx(ea["cvar"], rel=1e-4)
+
+
+def test_each_run_of_a_group_is_its_single_run_and_a_killed_group_resumes(tmp_path):
+    """seeds=[5,0] with the look-ahead switch (the guide's cost critic, two buffers, eq 5.8's ratios): run 0, on the
+    second block of env rows, continues the streams seed 0 starts alone; a group killed mid-student resumes to the
+    same results."""
+    args = ["sampling=lookahead_switch"]
+    _run(args + ["seed=0", f"hydra.run.dir={tmp_path / 'single'}"])
+    _run(args + ["seeds=[5,0]", f"hydra.run.dir={tmp_path / 'group'}"])
+    runs = _runs(tmp_path / "group")
+    assert sorted(runs) == [0, 5]
+    for d in runs.values():
+        assert {"policy.pt", "selection.json", "checkpoint.pt"} <= {p.name for p in (d / "guide").iterdir()}
+        assert {"policy.pt", "eval.json", "curves.json", "checkpoint.pt"} <= {p.name for p in (d / "student").iterdir()}
+    _same(tmp_path / "single", runs[0])
+    five, zero = (json.loads((runs[s] / "student" / "curves.json").read_text())["rows"] for s in (5, 0))
+    assert five[-1]["target_cost"] != zero[-1]["target_cost"]  # two runs, not one run twice
+
+    _run(args + ["seeds=[5,0]", f"hydra.run.dir={tmp_path / 'cut'}"], env={KILL: "200"}, expect=-9)
+    cut = _runs(tmp_path / "cut")
+    assert not (cut[0] / "student" / "eval.json").exists()
+    _run(args + ["seeds=[5,0]", f"hydra.run.dir={tmp_path / 'cut'}", "resume=true"])
+    for seed in (5, 0):
+        _same(runs[seed], cut[seed])
+
+
+def test_linear_decay_decreg_group_equals_its_single_run(tmp_path):
+    """The policy's per-run schedule (Algorithm 5's decay) and the loss's (DECREG's w) in a group."""
+    args = ["sampling=linear_decay", "reg=decreg", "total_frames=300"]
+    _run(args + ["seed=1", f"hydra.run.dir={tmp_path / 'single'}"])
+    _run(args + ["seeds=[1,2]", f"hydra.run.dir={tmp_path / 'group'}"])
+    runs = _runs(tmp_path / "group")
+    _same(tmp_path / "single", runs[1])
+    rows = json.loads((runs[2] / "student" / "curves.json").read_text())["rows"]
+    assert rows[0]["p_guide"] > rows[-1]["p_guide"] and rows[0]["kl_weight"] > rows[-1]["kl_weight"]
+
+
+def test_a_group_whose_guides_are_all_refused_trains_no_student(tmp_path):
+    out = _run(["seeds=[0,1]", "guide_training.cost_limit=0.001", f"hydra.run.dir={tmp_path}"], expect=1)
+    assert out.stderr.count("no guide epoch met the guide's cost limit 0.001") == 2
+    assert not list(tmp_path.glob("*/student"))
+
+
+def test_a_student_group_checks_every_guide_before_training(tmp_path):
+    """stage=student with one guide per run (guide=[...]): a guide unsafe in the student env stops the launch
+    before any student trains, naming that guide."""
+    _run(["stage=guide", "seed=0", f"hydra.run.dir={tmp_path / 'g'}"])
+    guide = tmp_path / "g" / "guide"
+    out = _run(["stage=student", "seeds=[0,1]", f"guide=[{guide},{guide}]", "guide_training.cost_limit=0.001",
+                f"hydra.run.dir={tmp_path / 's'}"], expect=1)
+    assert "fails its safety check in the student env" in out.stderr
+    assert not list((tmp_path / "s").glob("*/student/checkpoint.pt"))
+    bad = _run(["stage=student", "seeds=[0,1,2]", f"guide=[{guide},{guide}]", f"hydra.run.dir={tmp_path / 'b'}"],
+               expect=1)
+    assert "2 entries for 3 seeds" in bad.stderr
