@@ -85,3 +85,21 @@ def test_by_default_updates_never_stall_on_an_empty_buffer():
     lone_guide = MixtureReplay(capacity=100, batch_size=8)
     lone_guide.extend(batch([True] * 8))
     assert lone_guide.ready() and lone_guide.sample()["guide_acted"].all()
+
+
+@pytest.mark.parametrize("guide_rows", [3, 40])  # the proportional split while the guide buffer is short; exact
+def test_sample_columns_are_the_rows_sample_draws(guide_rows):
+    """The vectorized group's direct read draws the same indices from the same stream as ``sample``."""
+    replay = MixtureReplay(capacity=1000, batch_size=32)
+    replay.extend(batch([True] * guide_rows + [False] * 60))
+    g = torch.Generator().manual_seed(3)
+    replay.set_rng(g)
+    for _ in range(3):
+        state = g.get_state()
+        x, acted = replay.sample_columns(["x", "guide_acted"])
+        after = g.get_state()
+        g.set_state(state)
+        sample = replay.sample()
+        assert torch.equal(g.get_state(), after)  # the same draws, in the same order
+        assert torch.equal(x, sample["x"]) and torch.equal(acted, sample["guide_acted"])
+    assert int(acted.sum()) == (8 if guide_rows == 40 else round(32 * guide_rows / (60 + guide_rows)))

@@ -304,3 +304,26 @@ def test_lookahead_bad_settings_and_evaluation_as_student():
     with policy.acting_as_student():
         assert not env.rollout(6, policy)["guide_acted"].any()
     assert env.rollout(6, policy)["guide_acted"][0, :, 0].tolist() == [bool(x) for x in DANGER]
+
+
+@pytest.mark.parametrize("mode", ["linear_decay", "control_switch"])
+def test_tensor_level_actors_give_the_distributions_numbers(mode):
+    """The policy reads loc/scale from the actors' own networks on plain tensors (the fast path); collecting with
+    it or through torchrl's distributions (the path for other actor structures) gives the same data."""
+    fast = make_policy(mode, p_guide=0.5, p_stepwise=0.5)
+    slow = make_policy(mode, p_guide=0.5, p_stepwise=0.5)
+    assert set(fast._fast) == {"student", "guide"}
+    slow._fast = {}
+    data = []
+    for policy in (fast, slow):
+        torch.manual_seed(7)
+        data.append(collect(policy, make_env((1, 2, 3), horizon=6), frames=3 * 12, frames_per_batch=3 * 6))
+    for key in ("action", "guide_acted", "behaviour_log_prob", "student_log_prob", "guide_log_prob",
+                "importance_ratio"):
+        torch.testing.assert_close(data[0][key], data[1][key], rtol=1e-6, atol=1e-6, msg=key)
+    with torch.no_grad():  # the fast path follows the actor's parameters as they are trained
+        for p in fast.student.parameters():
+            p.add_(0.1)
+    td = make_env().reset()
+    loc = fast._params("student", td.select(*fast.student.in_keys))[0]
+    assert torch.allclose(loc, fast.student.get_dist(td.select(*fast.student.in_keys)).loc)

@@ -129,6 +129,24 @@ class MixtureReplay:
             parts.append(self.guide.sample(n_guide))
         return torch.cat(parts, 0) if len(parts) > 1 else parts[0]
 
+    def sample_columns(self, keys, batch_size: int | None = None) -> tuple[torch.Tensor, ...]:
+        """The entries ``keys`` of the batch :meth:`sample` draws (the same index draws, the same rows in the same
+        order), as plain tensors read from the storages: a vectorized group's fast path (hand-written: torchrl's
+        ``sample`` bookkeeping and the TensorDicts it builds cost more than a 32x32 update)."""
+        batch_size = self._batch(batch_size)
+        n_student, n_guide = self.sample_counts(batch_size)
+        drawn = []
+        for name, n, buf in (("student", n_student, self.student), ("guide", n_guide, self.guide)):
+            if n and len(buf) == 0:
+                raise RuntimeError(f"MixtureReplay: the {name} buffer is empty; check ready(batch_size) first.")
+            if n:
+                drawn.append((buf._storage._storage, buf._storage._rand_given_ndim(n)))
+        out = []
+        for key in keys:
+            parts = [rows.get(key)[index] for rows, index in drawn]
+            out.append(torch.cat(parts, 0) if len(parts) > 1 else parts[0])
+        return tuple(out)
+
     def set_rng(self, generator: torch.Generator) -> None:
         """Draw both buffers' sample indices from ``generator`` (torchrl's ``ReplayBuffer.set_rng``; a run of a
         vectorized group samples from its own stream)."""

@@ -76,6 +76,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import TanhNormal
 
 from torchrl_safe.collectors.log_prob import tanh_normal_log_prob, tanh_normal_sample
+from torchrl_safe.modules.functional import functional_tanh_normal_actor
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.transforms.safety_mapping import GUIDE_OBSERVATION_KEY
 
@@ -219,6 +220,11 @@ class GuideStudentPolicy(TensorDictModuleBase):
             )
         self.student = student
         self.guide = guide
+        self._fast = {}  # the actors' tensor-level networks over their own parameter tensors (see _params)
+        for which, actor in (("student", student), ("guide", guide)):
+            fa = functional_tanh_normal_actor(actor)
+            if fa is not None:
+                self._fast[which] = (fa, TensorDict.from_module(actor))
         self.mode = mode
         self.ratio_clip = (lo, hi)
         self.decay_rate = float(decay_rate)
@@ -284,6 +290,20 @@ class GuideStudentPolicy(TensorDictModuleBase):
             self._as_student = previous
 
     # -- pieces ---------------------------------------------------------------------------
+    def _params(self, which: str, td: TensorDictBase) -> tuple:
+        """``(loc, scale, low, high)`` of the student's or the guide's tanh-normal at ``td``: from the actor's own
+        network on plain tensors where its structure allows (:func:`~torchrl_safe.modules.functional.
+        functional_tanh_normal_actor`: the same numbers without torchrl's distribution bookkeeping, which costs
+        more than the 32x32 network), else from ``actor.get_dist``."""
+        actor = getattr(self, which)
+        fast = self._fast.get(which)
+        if fast is None:
+            dist = self._tanh_normal(actor, td)
+            return dist.loc, dist.scale, dist.low, dist.high
+        fa, params = fast
+        loc, scale = fa.net(fa.params(params), td.get(fa.in_key))
+        return loc, scale, fa.low.to(loc), fa.high.to(loc)
+
     @staticmethod
     def _tanh_normal(actor, td: TensorDictBase) -> TanhNormal:
         dist = actor.get_dist(td)
@@ -363,7 +383,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         deterministic = exploration_type() in _NON_RANDOM
         as_student = self._as_student or deterministic
-        student_dist = self._tanh_normal(self.student, tensordict.select(*self.student.in_keys))
+        s_loc, s_scale, s_low, s_high = self._params("student", tensordict.select(*self.student.in_keys))
         guide_obs = tensordict.get(self.guide_observation_key, None)
         if guide_obs is None:
             raise KeyError(
@@ -371,10 +391,10 @@ class GuideStudentPolicy(TensorDictModuleBase):
                 "SafetyMapping transform to the student env."
             )
         guide_td = TensorDict({self._guide_in_key: guide_obs}, batch_size=tensordict.batch_size)
-        guide_dist = self._tanh_normal(self.guide, guide_td)
+        g_loc, g_scale, g_low, g_high = self._params("guide", guide_td)
 
         s_action, s_lp = tanh_normal_sample(
-            student_dist.loc, student_dist.scale, student_dist.low, student_dist.high, deterministic
+            s_loc, s_scale, s_low, s_high, deterministic
         )
         lead = s_action.shape[:-1] + (1,)
         like = torch.empty(lead, device=s_action.device)
@@ -388,7 +408,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
 
         if guide.any():
             g_action, g_lp = tanh_normal_sample(
-                guide_dist.loc, guide_dist.scale, guide_dist.low, guide_dist.high, deterministic
+                g_loc, g_scale, g_low, g_high, deterministic
             )
             action = torch.where(guide, g_action, s_action)
         else:
@@ -397,11 +417,11 @@ class GuideStudentPolicy(TensorDictModuleBase):
         # Score the taken action under both policies; the acting policy's score is exact.
         student_lp = torch.where(
             guide,
-            tanh_normal_log_prob(action, student_dist.loc, student_dist.scale, student_dist.low, student_dist.high, self.eps),
+            tanh_normal_log_prob(action, s_loc, s_scale, s_low, s_high, self.eps),
             s_lp,
         )
         guide_other = tanh_normal_log_prob(
-            action, guide_dist.loc, guide_dist.scale, guide_dist.low, guide_dist.high, self.eps
+            action, g_loc, g_scale, g_low, g_high, self.eps
         )
         guide_lp = torch.where(guide, g_lp, guide_other)
         behaviour_lp = torch.where(guide, guide_lp, student_lp)

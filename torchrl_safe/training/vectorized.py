@@ -111,12 +111,15 @@ class RunSplitPolicy(TensorDictModuleBase):
 
     def forward(self, tensordict):
         S = len(self.policies)
-        rows = tensordict.reshape(S, -1)
+        n = tensordict.batch_size[0] // S
+        blocks = tensordict.select(*self.in_keys, strict=False).split(n, 0)  # run s's rows (views)
         outs = []
         for s, policy in enumerate(self.policies):
             with run_stream(self.generators[s]) if self.generators is not None else contextlib.nullcontext():
-                outs.append(policy(rows[s]).select(*self.out_keys, strict=False))
-        tensordict.update(torch.stack(outs).reshape(tensordict.batch_size))
+                outs.append(policy(blocks[s]))
+        for key in self.out_keys:
+            if key in outs[0].keys(True, True):
+                tensordict.set(key, torch.cat([o.get(key) for o in outs], 0))
         return tensordict
 
 
@@ -419,7 +422,8 @@ class VectorizedOffPolicyTrainer:
     def sample(self):
         """One batch from each run's replay, stacked to ``[S, B]`` (a TensorDict, or the tuple of ``group.in_keys``).
 
-        Uniform buffers are read directly: the same index draw as ``replay.sample()`` (``RandomSampler``,
+        Replays with a ``sample_columns(keys)`` method (SaGui's ``MixtureReplay``) are read through it. Uniform
+        buffers are read directly: the same index draw as ``replay.sample()`` (``RandomSampler``,
         same random numbers), then only the entries the loss reads, gathered per run from the storage tensors
         and stacked, as the tuple :meth:`VectorizedWCSAC.forward` also takes (the generic ``sample()`` +
         ``torch.stack`` costs about as much as the batched update at Spy size).
@@ -427,6 +431,10 @@ class VectorizedOffPolicyTrainer:
         trainers = self.trainers
         if self._fast is None:
             self._fast = self._fast_replays()
+            self._columns_of_replays = all(callable(getattr(t.replay, "sample_columns", None)) for t in trainers)
+        if not self._fast and self._columns_of_replays:  # e.g. SaGui's MixtureReplay: its own direct read
+            columns = [t.replay.sample_columns(self.group.in_keys) for t in trainers]
+            return tuple(torch.stack(cols) for cols in zip(*columns))
         if not self._fast:  # each run's sample (from its own stream: set_rng), only the entries the group reads
             return torch.stack([t.replay.sample().select(*self.group.in_keys) for t in trainers])
         idx = [t.replay._storage._rand_given_ndim(t.replay._batch_size) for t in trainers]
