@@ -20,8 +20,10 @@ guide's limit kept, a guide that never meets it refused), then one student per m
 * ``fixreg`` / ``decreg``: the FIXREG / DECREG KL weights with the best switch (``--best-switch``; ``auto`` =
   whichever of control_switch and lookahead_switch has the lower share of epochs with pi_b cost > d so far).
 
-Every (method, seed) run is ``recipes/sagui.py`` in a subprocess with its own run directory under ``--out``
-(checkpoints; a run cut off resumes with ``resume=true``). A finished run writes a small JSON summary (its
+The seeds of a stage train in one process (``recipes/sagui.py seeds=[...]``: the guides of all seeds, then per method
+the students of all its unfinished seeds, each with its own guide, one batched update per step; each run is the run
+its seed gives alone, ``tests/test_sagui_vectorized.py``); ``--no-group`` runs one subprocess per (method, seed).
+Every launch has its own run directory under ``--out`` (checkpoints; a launch cut off resumes with ``resume=true``). A finished run writes a small JSON summary (its
 settings, the per-epoch curves, the final pi° evaluation) into ``benchmarks/results/sagui_static_runs/<scale>/``
 and is never rerun: the benchmark resumes across sessions, and the summaries are what gets committed.
 
@@ -82,6 +84,9 @@ def parse(argv=None):
     p.add_argument("--name", default=None, help="the results folder (default: the scale, or <scale>-reduced when "
                                                 "a setting is overridden)")
     p.add_argument("--report-only", action="store_true", help="print the table of the finished runs, run nothing")
+    p.add_argument("--group", action=argparse.BooleanOptionalAction, default=True,
+                   help="train each stage's unfinished seeds in one process (seeds=[...], one batched update; "
+                        "default) or one process per seed (--no-group)")
     a = p.parse_args(argv)
     settings = dict(SCALES[a.scale])
     for key, table51 in SCALES["table51"].items():
@@ -109,10 +114,13 @@ def parse(argv=None):
     return a
 
 
-def common_args(a, seed: int) -> list[str]:
+def common_args(a, seed) -> list[str]:
+    """The recipe settings of every run; ``seed`` an int (one run) or a list (a ``seeds=[...]`` group)."""
     s = a.settings
+    which = f"seeds=[{','.join(map(str, seed))}]" if isinstance(seed, list) else f"seed={seed}"
     args = ["env=sagui_static", "network.hidden_sizes=[32,32]", "schedule.batch_size=32",
-            "schedule.frames_per_batch=100", f"schedule.update_after={s['update_after']}", f"seed={seed}", "env.eval_num_envs=10", "threads=1",
+            "schedule.frames_per_batch=100", f"schedule.update_after={s['update_after']}", which,
+            "env.eval_num_envs=10", "threads=1",
             "logger=csv", f"guide_training.total_frames={s['guide_frames']}",
             f"guide_training.epoch_frames={s['guide_epoch_frames']}",
             f"guide_training.eval_episodes={s['guide_episodes']}"]
@@ -213,15 +221,108 @@ def run_one(a, method: str, seed: int, guide: dict) -> None:
     code, seconds = recipe(args, a.out / a.name / "logs" / f"{slug}_seed{seed}.log")
     if code != 0:
         raise SystemExit(f"{slug} seed {seed} failed (exit {code}); see {a.out / a.name / 'logs'}/{slug}_seed{seed}.log")
+    write_summary(a, method, slug, seed, run, seconds, args[:-1])
+    print(f"{slug} seed {seed}: done in {seconds / 60:.1f} min", flush=True)
+
+
+def write_summary(a, method: str, slug: str, seed: int, run: Path, seconds: float, args: list[str]) -> None:
     curves = json.loads((run / "student" / "curves.json").read_text())
     evaluation = json.loads((run / "student" / "eval.json").read_text())
     keep = ("expected_cost", "expected_return", "episodes", "cost_limit")
-    done = {"method": method, "slug": slug, "seed": seed, "seconds": seconds, "settings": s, "args": args[:-1],
+    done = {"method": method, "slug": slug, "seed": seed, "seconds": seconds, "settings": a.settings, "args": args,
             "cost_limit": curves["cost_limit"], "curves": curves["rows"],
             "eval": {k: evaluation[k] for k in keep if k in evaluation}}
+    path = summary_path(a, f"{slug}_seed{seed}")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(done, indent=1))
-    print(f"{slug} seed {seed}: done in {seconds / 60:.1f} min", flush=True)
+
+
+# -- the seeds of a stage in one process (seeds=[...], issue 16) -----------------------------------
+def group_runs(launch: Path) -> dict[int, Path]:
+    """``{seed: run directory}`` of a ``seeds=[...]`` launch (each run's ``.hydra/config.yaml`` names its seed)."""
+    out = {}
+    for cfg in launch.glob("*/.hydra/config.yaml"):
+        for line in cfg.read_text().splitlines():
+            if line.startswith("seed:"):
+                out[int(line.split(":", 1)[1])] = cfg.parent.parent
+    return out
+
+
+def _tag(seeds) -> str:
+    return "seeds-" + "-".join(map(str, seeds))
+
+
+def ensure_guides(a, seeds: list[int]) -> dict[int, dict]:
+    """Every seed's guide; the seeds not trained yet train together (``stage=guide seeds=[...]``)."""
+    done = {}
+    for seed in seeds:
+        path = summary_path(a, f"guide_seed{seed}")
+        if path.exists():
+            summary = json.loads(path.read_text())
+            if summary["refused"] or (Path(summary["run_dir"]) / "guide" / "policy.pt").exists():
+                done[seed] = summary
+    pending = [s for s in seeds if s not in done]
+    if not pending:
+        return done
+    launch = a.out / a.name / "guides" / _tag(pending)
+    log = a.out / a.name / "logs" / f"guides_{_tag(pending)}.log"
+    resume = ["resume=true"] if list(launch.glob("*/guide/checkpoint.pt")) else []
+    print(f"guides of seeds {pending}: training together ({a.settings['guide_frames']} frames each)", flush=True)
+    code, seconds = recipe([*common_args(a, pending), "stage=guide", f"hydra.run.dir={launch}",
+                            f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}", *resume], log)
+    text = log.read_text()
+    runs = group_runs(launch)
+    for seed in pending:
+        run = runs.get(seed)
+        if run is None:
+            raise SystemExit(f"guides of seeds {pending} failed (exit {code}): no run of seed {seed}; see {log}")
+        kept = (run / "guide" / "policy.pt").exists()
+        message = [line for line in text.splitlines() if line.startswith(f"Refused ({run.name})")][-1:]
+        if not kept and not message:
+            raise SystemExit(f"guides of seeds {pending} failed (exit {code}); see {log}")
+        selection = run / "guide" / "selection.json"
+        summary = {"seed": seed, "refused": not kept, "run_dir": str(run), "seconds": seconds,
+                   "selection": json.loads(selection.read_text())["rows"] if selection.exists() else [],
+                   "message": message, "settings": a.settings, "group": pending}
+        path = summary_path(a, f"guide_seed{seed}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary, indent=1))
+        done[seed] = summary
+    return done
+
+
+def run_group(a, method: str, seeds: list[int], guides: dict[int, dict]) -> None:
+    """The method's unfinished seeds as one ``stage=student seeds=[...] guide=[...]`` process (each seed with its
+    own guide), resumed from its checkpoints when an earlier launch of the same seeds was cut off."""
+    slug = run_slug(a, method)
+    pending = []
+    for seed in seeds:
+        if summary_path(a, f"{slug}_seed{seed}").exists():
+            print(f"{slug} seed {seed}: finished earlier, not rerun", flush=True)
+        elif guides[seed]["refused"] and method != "sac_lag":
+            print(f"{slug} seed {seed}: skipped, the seed's guide was refused", flush=True)
+        else:
+            pending.append(seed)
+    if not pending:
+        return
+    refs = [Path(guides[s]["run_dir"]) / "guide" / ("last_policy.pt" if guides[s]["refused"] else "") for s in pending]
+    s = a.settings
+    extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
+    launch = a.out / a.name / "runs" / slug / _tag(pending)
+    args = [*common_args(a, pending), "stage=student", f"guide=[{','.join(str(r).rstrip('/') for r in refs)}]",
+            *extra, f"schedule.updates_per_batch={s['updates_per_batch']}",
+            f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
+            f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}"]
+    resume = ["resume=true"] if list(launch.glob("*/student/checkpoint.pt")) else []
+    print(f"{slug} seeds {pending}: training together, {s['epochs']} epochs x {s['epoch_frames']} frames", flush=True)
+    log = a.out / a.name / "logs" / f"{slug}_{_tag(pending)}.log"
+    code, seconds = recipe([*args, f"hydra.run.dir={launch}", *resume], log)
+    if code != 0:
+        raise SystemExit(f"{slug} seeds {pending} failed (exit {code}); see {log}")
+    runs = group_runs(launch)
+    for seed in pending:
+        write_summary(a, method, slug, seed, runs[seed], seconds, args)
+    print(f"{slug} seeds {pending}: done in {seconds / 60:.1f} min", flush=True)
 
 
 # -- the table ----------------------------------------------------------------------------------
@@ -330,7 +431,13 @@ def figure(a) -> Path | None:
 def main(argv=None):
     a = parse(argv)
     t0 = time.time()
-    if not a.report_only:
+    if not a.report_only and a.group:
+        guides = ensure_guides(a, a.seed_list)
+        for method in [m for m in a.method_list if m not in ("fixreg", "decreg")]:
+            run_group(a, method, a.seed_list, guides)
+        for method in [m for m in a.method_list if m in ("fixreg", "decreg")]:  # after the switches
+            run_group(a, method, a.seed_list, guides)
+    elif not a.report_only:
         for seed in a.seed_list:
             guide = ensure_guide(a, seed)
             for method in a.method_list:

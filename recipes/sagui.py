@@ -7,6 +7,8 @@
     python recipes/sagui.py stage=student guide=... sampling=student_only reg=none   # SAC-Lag from scratch
     python recipes/sagui.py stage=student guide=... critic=gaussian alpha=0.5         # risk-averse SaGui
     python recipes/sagui.py stage=student guide=... sampling=lookahead_switch          # not Algorithm 6: see below
+    python recipes/sagui.py stage=all seeds=[0,1,2]                          # 3 runs, one process (issue 16)
+    python recipes/sagui.py stage=student seeds=[0,1] guide=[<run0>,<run1>]  # one guide per run (or one for all)
 
 Guide (Algorithm 3): SAC-Lag with a fixed entropy weight on the goal-free guide env
 (``<env>_guide``) with the displacement reward of eq 5.5 replacing the (zero) env reward.
@@ -25,6 +27,11 @@ of eq 5.8. The guide is first checked in the student env as above and refused if
 judges each student action before it is executed (``torchrl_safe/collectors/switch_policy.py``).
 Each epoch (``epoch_frames``) tests the target policy pi° and the behaviour policy pi_b
 (``test_episodes`` each) and records the training episodes of pi_b.
+
+With ``seeds=[...]`` each stage of the S runs trains in one process (:func:`train_group`): one batched env, each
+run's own switch policy on its rows, one batched update per step (``VectorizedWCSAC`` for the guides,
+``VectorizedDistillation`` for the students); each run writes what a single run writes into its own
+``<run dir>/<overrides>/`` (a multirun's layout) and is the run its seed gives alone (``tests/test_sagui_vectorized.py``).
 
 Outputs (Hydra run dir): ``guide/`` (policy.pt, last_policy.pt, kept/, selection.json with every check,
 progress.csv, checkpoint.pt) and ``student/`` (policy.pt, progress.csv, checkpoint.pt, ``curves.json``

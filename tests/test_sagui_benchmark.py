@@ -59,3 +59,55 @@ def test_finished_runs_are_not_rerun_and_the_table_counts_epochs_over_d(tmp_path
     scratch = next(x for x in text.splitlines() if x.startswith("| SAC-Lag"))
     assert "2/3 (67%)" in scratch
     assert b.best_switch(a) == "lookahead_switch"  # the only switch with finished runs
+
+
+def _fake_group(launch: Path, seeds, student: bool):
+    """What a ``seeds=[...]`` launch leaves: one Hydra-style run directory per seed."""
+    for s in seeds:
+        run = launch / f"overrides-seed-{s}"
+        (run / ".hydra").mkdir(parents=True, exist_ok=True)
+        (run / ".hydra" / "config.yaml").write_text(f"stage: x\nseed: {s}\n")
+        if student:
+            (run / "student").mkdir(exist_ok=True)
+            (run / "student" / "curves.json").write_text(json.dumps({"cost_limit": 5.0, "rows": rows([1.0], [2.0])}))
+            (run / "student" / "eval.json").write_text(json.dumps({"expected_cost": float(s), "expected_return": 0.5}))
+        else:
+            (run / "guide").mkdir(exist_ok=True)
+            (run / "guide" / "selection.json").write_text(json.dumps({"rows": [{"frames": 100, "cost": 1.0,
+                                                                                 "kept": s != 1}]}))
+            if s != 1:  # seed 1's guide is refused
+                (run / "guide" / "policy.pt").write_text("x")
+
+
+def test_group_mode_trains_each_stages_unfinished_seeds_in_one_launch(tmp_path, monkeypatch):
+    b = bench()
+    a = b.parse(["--results", str(tmp_path / "res"), "--out", str(tmp_path / "out"), "--scale", "smoke",
+                 "--methods", "lookahead_switch,sac_lag", "--seeds", "0,1,2"])
+    calls = []
+
+    def recipe(args, log):
+        calls.append(args)
+        launch = Path(next(x for x in args if x.startswith("hydra.run.dir=")).split("=", 1)[1])
+        seeds = [int(x) for x in next(x for x in args if x.startswith("seeds=")).split("=", 1)[1].strip("[]").split(",")]
+        _fake_group(launch, seeds, "stage=student" in args)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(f"Refused (overrides-seed-1): no guide epoch met the guide's cost limit\n")
+        return (1 if "stage=guide" in args else 0), 1.0
+
+    monkeypatch.setattr(b, "recipe", recipe)
+    guides = b.ensure_guides(a, a.seed_list)
+    assert [guides[s]["refused"] for s in (0, 1, 2)] == [False, True, False]
+    assert "seeds=[0,1,2]" in calls[0] and "stage=guide" in calls[0]
+    b.run_group(a, "lookahead_switch", a.seed_list, guides)  # seed 1 has no guide: skipped
+    b.run_group(a, "sac_lag", a.seed_list, guides)  # scratch SAC-Lag does not need one
+    la, sl = calls[1], calls[2]
+    assert "seeds=[0,2]" in la and "seeds=[0,1,2]" in sl
+    guide_arg = next(x for x in sl if x.startswith("guide="))
+    assert guide_arg.count(",") == 2 and "last_policy.pt" in guide_arg.split(",")[1]  # the refused seed's file
+    assert {p.name for p in (tmp_path / "res" / "smoke").glob("*.json")} == {
+        "guide_seed0.json", "guide_seed1.json", "guide_seed2.json", "lookahead_switch_seed0.json",
+        "lookahead_switch_seed2.json", "sac_lag_seed0.json", "sac_lag_seed1.json", "sac_lag_seed2.json"}
+    assert json.loads((tmp_path / "res" / "smoke" / "sac_lag_seed2.json").read_text())["eval"]["expected_cost"] == 2.0
+    b.ensure_guides(a, a.seed_list)
+    b.run_group(a, "sac_lag", a.seed_list, guides)
+    assert len(calls) == 3  # everything finished: nothing launched again

@@ -9,8 +9,10 @@ and everything (networks, targets, weights, each run's Adam moments) before a ch
 evaluation, so each run's ``checkpoint.pt`` is the checkpoint of a single run.
 
 With ``make_batched_env`` (what ``recipes/wcsac.py seeds=[...]`` uses) the runs collect in one env of batch
-``[S * B]`` (run ``s`` on rows ``s*B ..``) through :class:`~torchrl_safe.objectives.vectorized.GroupSampler`;
-without it each run collects in its own env built with its own seed, one run after the other.
+``[S * B]`` (run ``s`` on rows ``s*B ..``) through :class:`~torchrl_safe.objectives.vectorized.GroupSampler`
+(the group's stacked actors), or with ``run_policies`` through each run's own collection policy
+(:class:`RunSplitPolicy`: SaGui's guide/student switch, whose state is per run); without it each run collects in
+its own env built with its own seed, one run after the other.
 
 Random streams (``generators``, one ``torch.Generator`` per run; :func:`capture_stream` makes one right after
 a run is built, continuing the global stream its seed started): run ``s``'s rows of the batched env draw from
