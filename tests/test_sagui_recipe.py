@@ -175,3 +175,24 @@ def test_lookahead_switch_student_uses_the_guides_cost_critic(tmp_path):
     rows = json.loads((tmp_path / "student_never" / "curves.json").read_text())["rows"]
     assert [r["guide_share"] for r in rows] == [0.0, 0.0]  # no proposal is above 1e9: updates go on anyway
     assert rows[-1]["updates"] > 0
+
+
+def test_lookahead_switch_refuses_a_guide_without_cost_critic_before_checking_it(tmp_path):
+    """A guide file without a cost critic (e.g. a student's or a hand-made policy.pt) cannot judge proposals: the
+    look-ahead switch refuses it before any work, the guide's check episodes included."""
+    import subprocess
+    import sys
+
+    from torchrl_safe.modules import load_policy, save_policy
+
+    recipe = load_recipe()
+    path = recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=1000"), tmp_path / "guide")
+    actor, spec = load_policy(path)
+    save_policy(tmp_path / "plain.pt", actor, spec["kind"], spec["net"], observation_keys=spec["observation_keys"])
+    cmd = [sys.executable, str(ROOT / "recipes" / "sagui.py"), "stage=student", f"guide={tmp_path / 'plain.pt'}",
+           "env=spy_unimodal", "guide_training.env=spy_unimodal", *SMALL, "guide_training.cost_limit=1000",
+           "sampling=lookahead_switch", f"hydra.run.dir={tmp_path / 'run'}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert out.returncode != 0
+    assert "needs the guide's cost critic" in out.stderr
+    assert "guide check in" not in out.stdout  # refused before the check's episodes
