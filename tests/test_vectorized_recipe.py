@@ -233,3 +233,16 @@ def test_the_group_update_device_is_checked(device, message):
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="0 CUDA device"):
             require_device(OmegaConf.create({"device": "cuda"}), accelerator=True)
+
+
+def test_a_path_in_the_overrides_names_one_directory_not_a_tree():
+    """guide=/a/b (sagui.py) put '/' into the run directory's name, nesting it under /a/...: one directory level,
+    still distinct from the same overrides without the path separators."""
+    from torchrl_safe.training.hydra_support import run_name
+
+    name = run_name("guide-/work/out/guide__seed-1")
+    assert "/" not in name and name.startswith("guide-_work_out_guide__seed-1")
+    assert run_name("guide-_work_out_guide__seed-1") != name
+    assert run_name("alpha-0.5__seed-1") == "alpha-0.5__seed-1"  # names without a separator are unchanged
+    long = run_name("guide-/" + "x" * 200)
+    assert "/" not in long and len(long) <= 100

@@ -13,14 +13,18 @@ MAX_NAME = 100
 def run_name(overrides: str) -> str:
     """A directory name for a run: its overrides, ``default`` if none, hashed if too long.
 
-    Deterministic, so rerunning the same command (with ``resume=true``) finds the same
-    directory.
+    A path separator in a value (``guide=/runs/g``) is written as ``_`` and the name then always carries
+    the hash of the original, so the name stays one directory level and distinct. Deterministic, so rerunning
+    the same command (with ``resume=true``) finds the same directory.
     """
     if not overrides:
         return "default"
+    digest = hashlib.sha1(overrides.encode()).hexdigest()[:10]
+    flat = overrides.replace("/", "_")
+    if flat != overrides:
+        return f"{flat[:MAX_NAME - 12]}__{digest}"
     if len(overrides) <= MAX_NAME:
         return overrides
-    digest = hashlib.sha1(overrides.encode()).hexdigest()[:10]
     return f"{overrides[:MAX_NAME - 12]}__{digest}"
 
 
