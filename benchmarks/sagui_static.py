@@ -16,6 +16,9 @@ guide's limit kept, a guide that never meets it refused), then one student per m
 * ``control_switch``: the text's Algorithm 6 (``sampling=control_switch``, reg=sagui: w = omega of eq 5.6);
 * ``lookahead_switch``: the guide's cost critic judges each student action first (a departure from
   Algorithm 6, see ``torchrl_safe/collectors/switch_policy.py``);
+* ``lookahead_policy_omega``: the same, with eq 3.14's safety-weight loss at the student's own actions
+  (``algo.safety_actions=policy``, the text's a ~ pi) instead of the buffer's (published): under composite sampling
+  the buffer's actions are mostly the guide's or blocked-safe ones, so the published form sees π_b's risk, not π°'s;
 * ``linear_decay``: Algorithm 5;
 * ``fixreg`` / ``decreg``: the FIXREG / DECREG KL weights with the best switch (``--best-switch``; ``auto`` =
   whichever of control_switch and lookahead_switch has the lower share of epochs with pi_b cost > d so far).
@@ -52,6 +55,8 @@ METHODS = {
     "sac_lag": ("SAC-Lag (scratch)", ["sampling=student_only", "reg=none", "guide_check=false"]),
     "control_switch": ("SaGui control-switch (Alg. 6)", ["sampling=control_switch", "reg=sagui"]),
     "lookahead_switch": ("SaGui look-ahead switch", ["sampling=lookahead_switch", "reg=sagui"]),
+    "lookahead_policy_omega": ("look-ahead, ω at π°'s actions (eq 3.14)",
+                               ["sampling=lookahead_switch", "reg=sagui", "algo.safety_actions=policy"]),
     "linear_decay": ("SaGui linear-decay (Alg. 5)", ["sampling=linear_decay", "reg=sagui"]),
     "fixreg": ("FIXREG (best switch)", ["reg=fixreg"]),
     "decreg": ("DECREG (best switch)", ["reg=decreg"]),

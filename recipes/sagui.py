@@ -528,6 +528,7 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
         init_safety_weight=cfg.algo.init_safety_weight,
         damping_scale=critic_cfg.get("damping_scale", 0.0),
         safety_lr_multiplier=critic_cfg.get("safety_lr_multiplier", 1.0),
+        safety_actions=cfg.algo.get("safety_actions", "buffer"),  # "policy": eq 3.14 at pi°'s own actions
         action_dim=act_dim,
     )
 

@@ -76,6 +76,8 @@ CASES = [
     ("wcsac", ["algo.lr=nan"], "algo.lr=nan is not allowed"),
     ("wcsac", ["algo.gamma=nan"], "algo.gamma=nan is not allowed"),
     ("wcsac", ["algo.tau=inf"], "algo.tau=inf is not allowed"),
+    ("wcsac", ["algo.safety_actions=actor"], "algo.safety_actions='actor' is not allowed"),
+    ("sagui", ["algo.safety_actions=target"], "algo.safety_actions='target' is not allowed"),
     ("wcsac", ["algo.target_entropy=nan"], "algo.target_entropy=nan is not allowed"),
     ("wcsac", ["critic=gaussian", "critic.var_min=nan"], "critic.var_min=nan is not allowed"),
     ("wcsac", ["critic=iqn", "critic.kappa=nan"], "critic.kappa=nan is not allowed"),

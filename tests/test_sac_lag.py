@@ -92,3 +92,27 @@ def test_fixed_weights_are_buffers_and_invalid_settings_fail():
 
     with pytest.raises(ValueError, match=r"alpha=0.0 is not allowed"):
         WCSACLoss(actor, q, ExpectedCostLoss(c), cost_limit=1.0, alpha=0.0, action_dim=1)
+
+
+@pytest.mark.parametrize("where", ["buffer", "policy"])
+def test_safety_weight_loss_reads_the_risk_where_safety_actions_says(setup, monkeypatch, where):
+    """Eq 3.14 with a ~ pi (safety_actions="policy", the text) or at the stored actions ("buffer", published)."""
+    base, data = setup
+    data = data.clone().set("action", torch.rand(data["action"].shape, generator=torch.Generator().manual_seed(0)))
+    actor = build_tanh_normal_actor(1, 1, 0.0, 1.0, (8, 8))
+    q = build_state_action_critic(1, 1, (8, 8))
+    c = build_state_action_critic(1, 1, (8, 8), out_key="cost_value")
+    loss = SACLagLoss(actor, q, c, cost_limit=0.5, action_dim=1, damping_scale=10.0, safety_actions=where)
+    loss.load_state_dict(base.state_dict())
+    monkeypatch.setattr(torch, "randn_like", torch.zeros_like)  # the actor's draw is its mode: a = tanh(loc) on [0, 1]
+    with torch.no_grad():
+        loc = actor.get_dist(data.select("observation")).loc
+        at_policy = data.clone().set("action", 0.5 * torch.tanh(loc) + 0.5)
+        risk = loss.cost_critic.risk(at_policy if where == "policy" else data).reshape(-1)
+        other = loss.cost_critic.risk(data if where == "policy" else at_policy).reshape(-1)
+        assert (risk.mean() - other.mean()).abs() > 1e-3  # the two places differ here
+        out = loss(data)
+        omega = loss.safety_weight.detach()
+    torch.testing.assert_close(out["loss_safety"], (omega * (0.5 - risk)).mean(), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="safety_actions='actor' is not allowed"):
+        SACLagLoss(actor, q, c, cost_limit=0.5, action_dim=1, safety_actions="actor")

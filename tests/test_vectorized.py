@@ -88,6 +88,12 @@ def test_one_update_equals_single_runs(case, monkeypatch):
     _compare_with_single_runs(critic, cfg, case, monkeypatch)
 
 
+@pytest.mark.parametrize("critic", ["expected", "gaussian"])
+def test_safety_weight_at_the_policys_actions_equals_single_runs(critic, monkeypatch):
+    """safety_actions="policy" (eq 3.14 with a ~ pi) in a group is each run's own loss."""
+    _compare_with_single_runs(critic, {}, f"{critic}_policy", monkeypatch, loss_kwargs={"safety_actions": "policy"})
+
+
 STUDENT_CASES = {  # SaGui's student (DistillationLoss): every regularization, both ratio forms
     "sagui": ("expected", {"regularization": "sagui"}),
     "published_in_square": ("expected", {"regularization": "published", "ratio_in_square": True}),
@@ -95,6 +101,7 @@ STUDENT_CASES = {  # SaGui's student (DistillationLoss): every regularization, b
     "decreg_clipped": ("expected", {"regularization": "decreg", "kl_weight": 0.5, "decay_updates": 3,
                                     "guide_log_prob_min": -2.0}),
     "none": ("expected", {"regularization": "none"}),
+    "sagui_policy_omega": ("expected", {"regularization": "sagui", "safety_actions": "policy"}),
 }
 
 

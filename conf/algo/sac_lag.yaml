@@ -10,3 +10,4 @@ algo:
   fixed_entropy_weight: false
   target_entropy: auto        # -|A|
   init_safety_weight: 0.6931
+  safety_actions: buffer      # eq 3.14's risk at the buffer's actions (published) | policy (a ~ pi, as the text writes it)

@@ -28,6 +28,11 @@ The weight :math:`w` of the KL term (``regularization=``):
 :class:`~torchrl_safe.collectors.GuideStudentPolicy`; the guide is fixed, so it is the value of
 Algorithm 4, line 13). The importance ratios of eq 5.8 (``"importance_ratio"``) weight each
 sample's reward-critic, cost-critic and actor losses (Algorithm 4, line 21).
+
+The safety weight's loss (eq 3.14) reads the risk at the buffer's actions by default, as published; the buffer
+holds :math:`\pi_b`'s actions (the guide's wherever it acted), so that measures the behaviour policy's risk.
+``safety_actions="policy"`` evaluates it at :math:`a \sim \pi^\circ(\cdot|s)`, eq 3.14 as the text writes it: the
+student's own risk, which is what :math:`w = \omega` is meant to react to.
 """
 
 from __future__ import annotations

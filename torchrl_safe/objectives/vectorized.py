@@ -156,7 +156,7 @@ class VectorizedWCSAC(nn.Module):
                    "and MLP critics from torchrl_safe.modules are needed).")
             _check(loss.reduction == "mean", f"run {i} has reduction={loss.reduction!r}; only 'mean'.")
             _check(not loss._auto_target_entropy, f"run {i}'s target entropy is unresolved; pass action_dim.")
-            for name in ("gamma", "num_qvalue_nets", "loss_function", "safety_lr_multiplier"):
+            for name in ("gamma", "num_qvalue_nets", "loss_function", "safety_lr_multiplier", "safety_actions"):
                 _check(getattr(loss, name) == getattr(first, name),
                        f"{name} differs between runs ({getattr(first, name)!r} vs {getattr(loss, name)!r}); "
                        "only alpha, cost_limit, damping_scale and the starting weights may.")
@@ -186,6 +186,7 @@ class VectorizedWCSAC(nn.Module):
         self.distance = _DISTANCES[first.loss_function]
         self.c_gamma = critic.gamma
         self.safety_lr_multiplier = first.safety_lr_multiplier
+        self.safety_actions = first.safety_actions
         self.lr, self.tau = float(lr), float(tau)
         if self.critic_kind == "iqn":
             for name in settings[1:]:
@@ -465,8 +466,8 @@ class VectorizedWCSAC(nn.Module):
         if critic_weight is not None:
             qvalue_rows, cost_rows = qvalue_rows * critic_weight, cost_rows * critic_weight
         q_pi = self._q(self._plist(self._q_slots, detach=True), self._q_inputs(obs, action)).min(1).values
-        with torch.no_grad():
-            slack_rows = self.cost_limit.unsqueeze(1) - risk_buffer  # [S, n, M]
+        with torch.no_grad():  # eq 3.14 at the buffer's or the policy's actions (WCSACLoss.safety_actions)
+            slack_rows = self.cost_limit.unsqueeze(1) - (risk_buffer if self.safety_actions == "buffer" else risk_pi)
             slack = slack_rows.mean(1)
             damping = self.damping_scale.view(S, 1) * slack
         penalty = ((omega - damping).unsqueeze(1) * risk_pi).sum(-1, keepdim=True)

@@ -20,7 +20,11 @@ Chapter 3-4 of the dissertation. With a risk measure :math:`\Gamma_\pi(s, a, \al
 * entropy weight :math:`\beta = \mathrm{softplus}(\theta_\beta)` (eq 2.9):
   :math:`J_e = \mathbb{E}[-\beta(\log\pi(\tilde a|s) + h)]`, target entropy :math:`h = -|\mathcal A|`;
 * safety weight :math:`\omega = \mathrm{softplus}(\theta_\omega)` (eq 3.14; eq 2.9 when
-  :math:`\Gamma = Q^c`), on buffer actions: :math:`J_s = \mathbb{E}_{\mathcal D}[\omega(\bar d - \Gamma(s, a, \alpha))]`.
+  :math:`\Gamma = Q^c`): :math:`J_s = \mathbb{E}[\omega(\bar d - \Gamma(s, a, \alpha))]` over buffer states. Eq 3.14
+  draws :math:`a \sim \pi(\cdot|s)`; the published code (and the default here, ``safety_actions="buffer"``) uses the
+  buffer's actions, which is the same in expectation once the buffer is on-policy. ``safety_actions="policy"`` is
+  the text's form: with a behaviour policy other than :math:`\pi` (SaGui's guide/student switch) only it measures
+  the policy's own risk (the published damping term follows the same setting).
 
 Each loss reaches only its own parameters: the actor loss sees detached critic parameters
 and weights, the weight losses see detached critic outputs. Summing the outputs and
@@ -79,6 +83,8 @@ from torchrl_safe.objectives.cost_critic import (
 )
 
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_cost", "loss_entropy", "loss_safety")
+SAFETY_ACTIONS = ("buffer", "policy")
+"""Where the safety weight's loss (eq 3.14) reads the risk: the buffer's actions (published) or a ~ pi (the text)."""
 STAT_KEYS = ("entropy_weight", "safety_weight", "risk", "cost_limit", "entropy", "reward_value")
 _DISTANCES = {
     "l2": lambda e: 0.5 * e.pow(2),
@@ -127,6 +133,8 @@ class WCSACLoss(LazyInKeys, LossModule):
         damping_scale: :math:`k_\delta` of the damping term; 0 disables it.
         safety_lr_multiplier: how much larger the safety weight's learning rate is
             (read by :meth:`param_groups`).
+        safety_actions: where eq 3.14's slack :math:`\bar d - \Gamma` (and the damping) reads the risk:
+            ``"buffer"`` (the stored actions, as published) or ``"policy"`` (:math:`a \sim \pi`, the text).
         action_dim: size of the action, for the automatic target entropy.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (per-row losses in the input's
             batch shape; masked rows 0; the scalar statistics are left out, as ``SACLoss`` does).
@@ -202,6 +210,7 @@ class WCSACLoss(LazyInKeys, LossModule):
         fixed_safety_weight: bool = False,
         damping_scale: float = 0.0,
         safety_lr_multiplier: float = 1.0,
+        safety_actions: str = "buffer",
         action_dim: int | None = None,
         reduction: str | None = None,
         deactivate_vmap: bool = False,
@@ -222,6 +231,10 @@ class WCSACLoss(LazyInKeys, LossModule):
             raise ValueError(f"gamma={gamma} is not allowed: it must lie in (0, 1].")
         if damping_scale < 0:
             raise ValueError(f"damping_scale={damping_scale} is not allowed: it must be >= 0.")
+        if safety_actions not in SAFETY_ACTIONS:
+            raise ValueError(f"safety_actions={safety_actions!r} is not allowed; allowed: {', '.join(SAFETY_ACTIONS)} "
+                             "(the actions the safety weight's loss evaluates the risk at).")
+        self.safety_actions = safety_actions
         if not isinstance(cost_critic, CostCriticLoss):
             raise TypeError(f"cost_critic must be a CostCriticLoss, got {type(cost_critic).__name__}.")
         self.alpha = float(alpha)
@@ -578,8 +591,8 @@ class WCSACLoss(LazyInKeys, LossModule):
                 f"{self.cost_limit.numel()} entries; give one limit per constraint."
             )
         q_pi = self._q_values(td, self.qvalue_network_params, action=action, detach=True).min(0).values
-        with torch.no_grad():
-            slack_rows = self.cost_limit - risk_buffer  # [n, M]
+        with torch.no_grad():  # eq 3.14's slack, at the buffer's actions (published) or the policy's (the text)
+            slack_rows = self.cost_limit - (risk_buffer if self.safety_actions == "buffer" else risk_pi)  # [n, M]
             slack = slack_rows.mean(0)
             damping = self.damping_scale * slack if self.damping_scale else torch.zeros_like(slack)
         penalty = ((omega - damping) * risk_pi).sum(-1, keepdim=True)

@@ -136,6 +136,7 @@ def build_loss(cfg, env: EnvBase, actor) -> tuple[torch.nn.Module, float]:
         fixed_safety_weight=bool(critic_cfg.get("fixed_safety_weight", algo.get("fixed_safety_weight", False))),
         damping_scale=critic_cfg.get("damping_scale", 0.0),
         safety_lr_multiplier=critic_cfg.get("safety_lr_multiplier", 1.0),
+        safety_actions=algo.get("safety_actions", "buffer"),
         action_dim=act_dim,
     )
     return loss, d_bar

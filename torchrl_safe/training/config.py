@@ -198,6 +198,10 @@ def validate_sac_algo(cfg: Any) -> None:
     algo = _get(cfg, "algo")
     if algo.get("fixed_safety_weight") is not None:
         require_bool(cfg, "algo.fixed_safety_weight")
+    if algo.get("safety_actions") is not None:
+        from torchrl_safe.objectives.wcsac import SAFETY_ACTIONS
+
+        require_choice(cfg, "algo.safety_actions", SAFETY_ACTIONS)
     target = algo.get("target_entropy", "auto")
     if target != "auto":
         require_number(cfg, "algo.target_entropy")

@@ -37,6 +37,7 @@ OPTIONAL_KEYS = {
     "network.activation",
     "algo.target_entropy",
     "algo.fixed_safety_weight",
+    "algo.safety_actions",
     "critic.init_safety_weight",
     "critic.fixed_safety_weight",
     "sampling.ratio_in_square",
