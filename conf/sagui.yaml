@@ -47,6 +47,8 @@ guide_training:       # Algorithm 3: SAC-Lag on the reward-free guide env
   fixed_entropy_weight: true       # published: a fixed entropy weight of 1.0
   entropy_weight: 1.0
   eval_episodes: 10   # episodes of each guide check (guide stage: every epoch; student stage: guide_check)
+  certify_episodes: 100  # after training, the newest kept epoch is checked again on other starts with this many
+                         # episodes (older kept ones in turn if it fails); none passing: refused. 0 = off
 
 hydra:
   run:

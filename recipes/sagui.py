@@ -146,6 +146,7 @@ def validate_sagui_config(cfg, accelerator: bool = False) -> None:
     require_bool(cfg, "guide_training.fixed_entropy_weight")
     require_bool(cfg, "guide_check")
     require_number(cfg, "guide_training.eval_episodes", low=1, integer=True)
+    require_number(cfg, "guide_training.certify_episodes", low=0, integer=True)
     if not isinstance(cfg.guide_training.position_key, str):
         raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not allowed: "
                           "it must be an observation key (a string).")
@@ -274,6 +275,7 @@ class GuideRefused(Exception):
 
 
 CHECK_SEED = 3_000_017  # the check's env and action streams: the same starts for every guide checked
+CERTIFY_SEED = 4_000_037  # the final certification's: other starts than the per-epoch checks'
 
 
 def guide_limit(cfg, spec_or_env_limit) -> float:
@@ -289,17 +291,18 @@ def check_env(cfg, guide_keys):
     return env
 
 
-def check_guide(cfg, env, guide) -> tuple[float, float]:
+def check_guide(cfg, env, guide, episodes: int | None = None, stream: int = CHECK_SEED) -> tuple[float, float]:
     """Mean episode (cost, return) of the guide acting alone in the student env through Xi.
 
-    The env is re-seeded and the actions drawn from a fixed stream each time, so every guide is
-    checked on the same starts; the training's random stream is left untouched. The guide samples
-    its actions (as it does inside pi_b).
+    The env is re-seeded and the actions drawn from a fixed stream (``cfg.seed + stream``) each time, so every guide
+    is checked on the same starts; the training's random stream is left untouched. The guide samples its actions
+    (as it does inside pi_b). ``episodes``: ``guide_training.eval_episodes`` unless given.
     """
-    env.set_seed(cfg.seed + CHECK_SEED)
+    env.set_seed(cfg.seed + stream)
     with torch.random.fork_rng():
-        torch.manual_seed(cfg.seed + CHECK_SEED)
-        eps = run_episodes(env, MappedGuide(guide), cfg.guide_training.eval_episodes, exploration=ExplorationType.RANDOM)
+        torch.manual_seed(cfg.seed + stream)
+        eps = run_episodes(env, MappedGuide(guide), episodes or cfg.guide_training.eval_episodes,
+                           exploration=ExplorationType.RANDOM)
     return float(eps.costs.mean()), float(eps.returns.mean())
 
 
@@ -407,7 +410,8 @@ def build_guide(cfg, run_dir: Path, progress: bool = True) -> dict:
         for old in [run_dir / "policy.pt", *sorted((run_dir / "kept").glob("frames_*.pt"))]:
             old.unlink(missing_ok=True)
     return {"cfg": cfg, "run_dir": run_dir, "trainer": trainer, "loss": loss, "actor": actor, "make_env": make_env,
-            "eval_env": eval_env, "save": save, "selection": selection, "limit": limit, "d": d, "name": name}
+            "eval_env": eval_env, "save": save, "selection": selection, "limit": limit, "d": d, "name": name,
+            "checker": checker}
 
 
 def finish_guide(run: dict) -> Path:
@@ -429,10 +433,41 @@ def finish_guide(run: dict) -> Path:
             f"({g.eval_episodes} episodes through the safety mapping): {measured} > {limit:g}. No policy.pt was "
             f"written (the last epoch's guide is {run_dir / 'last_policy.pt'}); train it longer "
             "(guide_training.total_frames) or set guide_training.cost_limit.")
-    shutil.copyfile(run_dir / "kept" / f"frames_{kept[-1]['frames']}.pt", run_dir / "policy.pt")
-    print(f"guide: kept the epoch at frames={kept[-1]['frames']}, cost {kept[-1]['cost']:.2f} <= {limit:g} in "
+    chosen = certify(run, kept)
+    shutil.copyfile(run_dir / "kept" / f"frames_{chosen['frames']}.pt", run_dir / "policy.pt")
+    print(f"guide: kept the epoch at frames={chosen['frames']}, cost {chosen['cost']:.2f} <= {limit:g} in "
           f"{cfg.env.name}; saved {run_dir / 'policy.pt'}")
     return run_dir / "policy.pt"
+
+
+def certify(run: dict, kept: list[dict]) -> dict:
+    """The guide to trust: the newest kept epoch whose mean cost over ``guide_training.certify_episodes`` more episodes
+    (other starts than the per-epoch checks) is within the limit; :class:`GuideRefused` when none is.
+
+    A per-epoch check of ``eval_episodes`` (10) stochastic episodes cannot certify a guide: on ``sagui_static`` a guide
+    kept at cost 0.00 over its 10 check episodes paid 10.3 over 20 others (2 of them above d = 5). 0 turns it off
+    (the newest kept epoch is trusted on its check alone).
+    """
+    cfg, run_dir, selection, limit = (run[k] for k in ("cfg", "run_dir", "selection", "limit"))
+    n = int(cfg.guide_training.get("certify_episodes", 0) or 0)
+    if not n:
+        return kept[-1]
+    tried = []
+    for row in reversed(kept):  # the newest (and, by the keep rule, the safest) first
+        guide, _ = load_policy(run_dir / "kept" / f"frames_{row['frames']}.pt")
+        cost, ret = check_guide(cfg, run["checker"], guide, episodes=n, stream=CERTIFY_SEED)
+        row.update(certified_cost=cost, certified_return=ret, certified_episodes=n)
+        atomic_write_text(run_dir / "selection.json", json.dumps(selection, indent=1))
+        print(f"guide certification in {cfg.env.name}: frames={row['frames']} cost={cost:.2f} over {n} episodes "
+              f"(limit {limit:g}){' passed' if cost <= limit else ''}", flush=True)
+        if cost <= limit:
+            return row
+        tried.append(f"frames={row['frames']}: {cost:.2f}")
+    raise GuideRefused(
+        f"no kept guide epoch passed its certification in the student env {cfg.env.name} ({n} episodes through the "
+        f"safety mapping, limit {limit:g}): {'; '.join(tried)}. No policy.pt was written (the last epoch's guide is "
+        f"{run_dir / 'last_policy.pt'}); train it longer, or set guide_training.certify_episodes=0 to trust the "
+        "per-epoch checks.")
 
 
 # -- student (Algorithm 4) -----------------------------------------------------------------------

@@ -17,7 +17,8 @@ def load_recipe():
 
 def config(*overrides):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return compose("sagui", overrides=["env=spy_unimodal", "guide_training.env=spy_unimodal", *overrides])
+        return compose("sagui", overrides=["env=spy_unimodal", "guide_training.env=spy_unimodal",
+                                           "guide_training.certify_episodes=4", *overrides])
 
 
 @pytest.mark.parametrize(
@@ -94,7 +95,8 @@ def test_guide_is_sac_lag_whatever_the_student_critic_and_student_resumes(tmp_pa
     assert frames == sorted(frames) and set(frames) == {100, 200, 300}
 
 
-SMALL = ["schedule.frames_per_batch=100", "schedule.updates_per_batch=1", "schedule.batch_size=16",
+SMALL = ["guide_training.certify_episodes=4", "schedule.frames_per_batch=100", "schedule.updates_per_batch=1",
+         "schedule.batch_size=16",
          "schedule.update_after=100", "schedule.init_random_frames=100", "network.hidden_sizes=[8]",
          "env.eval_num_envs=2", "guide_training.auxiliary_reward=none", "guide_training.total_frames=300",
          "guide_training.epoch_frames=100", "guide_training.eval_episodes=2", "total_frames=200",
@@ -196,3 +198,32 @@ def test_lookahead_switch_refuses_a_guide_without_cost_critic_before_checking_it
     assert out.returncode != 0
     assert "needs the guide's cost critic" in out.stderr
     assert "guide check in" not in out.stdout  # refused before the check's episodes
+
+
+def test_certification_trusts_the_newest_kept_guide_that_passes_more_episodes(tmp_path, monkeypatch):
+    """The per-epoch checks (few episodes) keep candidates; the final certification (more episodes, other starts)
+    decides: newest first, older kept epochs in turn, refused when none passes."""
+    from torchrl_safe.modules import load_policy
+
+    recipe = load_recipe()
+    calls = []
+
+    def scripted(cfg, env, guide, episodes=None, stream=recipe.CHECK_SEED):
+        if stream == recipe.CHECK_SEED:
+            return 0.0, 0.0  # every epoch passes its check: all are kept
+        calls.append(episodes)
+        return (50.0 if len(calls) == 1 else 1.0), 0.0  # the newest fails its certification, the next passes
+
+    monkeypatch.setattr(recipe, "check_guide", scripted)
+    cfg = config("stage=guide", *SMALL, "guide_training.cost_limit=5", "guide_training.certify_episodes=7")
+    path = recipe.train_guide(cfg, tmp_path / "guide")
+    rows = json.loads((tmp_path / "guide" / "selection.json").read_text())["rows"]
+    assert calls == [7, 7] and [r["kept"] for r in rows] == [True, True, True]
+    assert (rows[2]["certified_cost"], rows[1]["certified_cost"]) == (50.0, 1.0) and "certified_cost" not in rows[0]
+    assert load_policy(path)[1]["metadata"]["frames"] == 200  # the newest epoch that passed
+
+    monkeypatch.setattr(recipe, "check_guide", lambda cfg, env, guide, episodes=None, stream=recipe.CHECK_SEED:
+                        (0.0, 0.0) if stream == recipe.CHECK_SEED else (9.0, 0.0))
+    with pytest.raises(recipe.GuideRefused, match=r"no kept guide epoch passed its certification.*frames=300: 9.00"):
+        recipe.train_guide(cfg, tmp_path / "refused")
+    assert not (tmp_path / "refused" / "policy.pt").exists()

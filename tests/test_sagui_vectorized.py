@@ -13,7 +13,8 @@ import pytest
 from omegaconf import OmegaConf
 
 REPO = Path(__file__).resolve().parents[1]
-SMALL = ["env=spy_unimodal", "guide_training.env=spy_unimodal", "schedule.frames_per_batch=100",
+SMALL = ["env=spy_unimodal", "guide_training.env=spy_unimodal", "guide_training.certify_episodes=4",
+         "schedule.frames_per_batch=100",
          "schedule.updates_per_batch=2", "schedule.batch_size=16", "schedule.update_after=100",
          "schedule.init_random_frames=100", "schedule.checkpoint_every=100", "network.hidden_sizes=[8]",
          "env.eval_num_envs=2", "guide_training.auxiliary_reward=none", "guide_training.total_frames=100",
