@@ -42,6 +42,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -257,6 +258,19 @@ def _tag(seeds) -> str:
     return "seeds-" + "-".join(map(str, seeds))
 
 
+def guide_copy(a, seed: int, refused: bool = False) -> Path:
+    """The committed copy of a seed's guide (``policy.pt``, or ``last_policy.pt`` of a refused one): the run
+    directories under ``--out`` do not outlive a working session, the later methods must use the same guides."""
+    return a.results / a.name / "guides" / f"seed{seed}{'_last' if refused else ''}.pt"
+
+
+def guide_file_of(a, summary: dict) -> Path:
+    """The guide a student of this seed is given (the committed copy when the run directory is gone)."""
+    seed, refused = summary["seed"], summary["refused"]
+    run = Path(summary["run_dir"]) / "guide" / ("last_policy.pt" if refused else "policy.pt")
+    return run if run.exists() else guide_copy(a, seed, refused)
+
+
 def ensure_guides(a, seeds: list[int]) -> dict[int, dict]:
     """Every seed's guide; the seeds not trained yet train together (``stage=guide seeds=[...]``)."""
     done = {}
@@ -264,7 +278,7 @@ def ensure_guides(a, seeds: list[int]) -> dict[int, dict]:
         path = summary_path(a, f"guide_seed{seed}")
         if path.exists():
             summary = json.loads(path.read_text())
-            if summary["refused"] or (Path(summary["run_dir"]) / "guide" / "policy.pt").exists():
+            if guide_file_of(a, summary).exists():
                 done[seed] = summary
     pending = [s for s in seeds if s not in done]
     if not pending:
@@ -286,6 +300,8 @@ def ensure_guides(a, seeds: list[int]) -> dict[int, dict]:
         if not kept and not message:
             raise SystemExit(f"guides of seeds {pending} failed (exit {code}); see {log}")
         selection = run / "guide" / "selection.json"
+        guide_copy(a, seed).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(run / "guide" / ("policy.pt" if kept else "last_policy.pt"), guide_copy(a, seed, not kept))
         summary = {"seed": seed, "refused": not kept, "run_dir": str(run), "seconds": seconds,
                    "selection": json.loads(selection.read_text())["rows"] if selection.exists() else [],
                    "message": message, "settings": a.settings, "group": pending}
@@ -310,7 +326,7 @@ def run_group(a, method: str, seeds: list[int], guides: dict[int, dict]) -> None
             pending.append(seed)
     if not pending:
         return
-    refs = [Path(guides[s]["run_dir"]) / "guide" / ("last_policy.pt" if guides[s]["refused"] else "") for s in pending]
+    refs = [guide_file_of(a, guides[s]) for s in pending]
     s = a.settings
     extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
     launch = a.out / a.name / "runs" / slug / _tag(pending)

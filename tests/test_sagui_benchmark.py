@@ -75,6 +75,7 @@ def _fake_group(launch: Path, seeds, student: bool):
             (run / "guide").mkdir(exist_ok=True)
             (run / "guide" / "selection.json").write_text(json.dumps({"rows": [{"frames": 100, "cost": 1.0,
                                                                                  "kept": s != 1}]}))
+            (run / "guide" / "last_policy.pt").write_text("last")
             if s != 1:  # seed 1's guide is refused
                 (run / "guide" / "policy.pt").write_text("x")
 
@@ -111,3 +112,14 @@ def test_group_mode_trains_each_stages_unfinished_seeds_in_one_launch(tmp_path, 
     b.ensure_guides(a, a.seed_list)
     b.run_group(a, "sac_lag", a.seed_list, guides)
     assert len(calls) == 3  # everything finished: nothing launched again
+    # the guides are kept beside the summaries: a later session (whose run directories are gone) gives the next
+    # method's students the same guide files
+    import shutil
+
+    shutil.rmtree(tmp_path / "out")
+    assert (tmp_path / "res" / "smoke" / "guides" / "seed1_last.pt").read_text() == "last"
+    later = b.ensure_guides(a, a.seed_list)
+    assert len(calls) == 3 and [later[s]["refused"] for s in (0, 1, 2)] == [False, True, False]
+    b.run_group(a, "control_switch", a.seed_list, later)
+    assert f"guide=[{tmp_path / 'res' / 'smoke' / 'guides' / 'seed0.pt'},{tmp_path / 'res' / 'smoke' / 'guides' / 'seed2.pt'}]" \
+        in calls[-1]
