@@ -48,6 +48,26 @@ from torchrl_safe.objectives.wcsac import WCSACLoss
 REGULARIZATIONS = ("sagui", "fixreg", "decreg", "published", "none")
 
 
+def kl_weight_of(regularization: str, omega: torch.Tensor, kl_weight: float, progress: torch.Tensor) -> torch.Tensor:
+    r"""The KL weight :math:`w` of eq 5.6 for a (detached) safety weight ``omega`` (any shape: one per run in a
+    vectorized group) under ``regularization`` (see the module docstring); ``progress`` is DECREG's :math:`p`."""
+    if regularization == "sagui":
+        return omega
+    if regularization == "published":
+        return 0.1 * omega + 0.01
+    if regularization == "fixreg":
+        return torch.full_like(omega, kl_weight)
+    if regularization == "decreg":
+        return kl_weight * (1.0 - progress).to(omega)
+    return torch.zeros_like(omega)
+
+
+def check_progress(fraction: float) -> float:
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"fraction={fraction} is not allowed: progress lies in [0, 1].")
+    return float(fraction)
+
+
 class DistillationLoss(WCSACLoss):
     r"""The SaGui student's loss: :class:`WCSACLoss` with the KL-to-guide reward of eq 5.6.
 
@@ -119,23 +139,13 @@ class DistillationLoss(WCSACLoss):
 
     def set_progress(self, fraction: float) -> None:
         """Set the training progress :math:`p \\in [0, 1]` that ``"decreg"`` decays with."""
-        if not 0.0 <= fraction <= 1.0:
-            raise ValueError(f"fraction={fraction} is not allowed: progress lies in [0, 1].")
-        self.progress.fill_(float(fraction))
+        self.progress.fill_(check_progress(fraction))
 
     @property
     def kl_weight(self) -> torch.Tensor:
         r"""The current (detached) weight :math:`w` of the KL-to-guide term."""
-        omega = self.safety_weight.detach().mean()
-        if self.regularization == "sagui":
-            return omega
-        if self.regularization == "published":
-            return 0.1 * omega + 0.01
-        if self.regularization == "fixreg":
-            return torch.full_like(omega, self.kl_weight_value)
-        if self.regularization == "decreg":
-            return self.kl_weight_value * (1.0 - self.progress).to(omega)
-        return torch.zeros_like(omega)
+        return kl_weight_of(self.regularization, self.safety_weight.detach().mean(), self.kl_weight_value,
+                            self.progress)
 
     def _guide_reward(self, tensordict: TensorDictBase) -> torch.Tensor:
         key = self.tensor_keys.guide_log_prob

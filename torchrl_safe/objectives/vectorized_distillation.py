@@ -22,7 +22,7 @@ from typing import Sequence
 
 import torch
 
-from torchrl_safe.objectives.distillation import DistillationLoss
+from torchrl_safe.objectives.distillation import DistillationLoss, check_progress, kl_weight_of
 from torchrl_safe.objectives.vectorized import VectorizedWCSAC, _check
 
 _SHARED = ("regularization", "kl_weight_value", "decay_updates", "ratio_in_square", "guide_log_prob_min")
@@ -56,23 +56,13 @@ class VectorizedDistillation(VectorizedWCSAC):
     # -- the KL weight w_s (DistillationLoss.kl_weight, per run) ------------------------------------
     def set_progress(self, fraction: float) -> None:
         """Set every run's training progress :math:`p \\in [0, 1]` (``"decreg"``; ``DistillationLoss.set_progress``)."""
-        if not 0.0 <= fraction <= 1.0:
-            raise ValueError(f"fraction={fraction} is not allowed: progress lies in [0, 1].")
-        self.progress.fill_(float(fraction))
+        self.progress.fill_(check_progress(fraction))
 
     @property
     def kl_weight(self) -> torch.Tensor:
-        r"""The (detached) KL weights :math:`w_s`, ``[S]``."""
-        omega = self.safety_weight.detach().mean(-1)
-        if self.regularization == "sagui":
-            return omega
-        if self.regularization == "published":
-            return 0.1 * omega + 0.01
-        if self.regularization == "fixreg":
-            return torch.full_like(omega, self.kl_weight_value)
-        if self.regularization == "decreg":
-            return self.kl_weight_value * (1.0 - self.progress).to(omega)
-        return torch.zeros_like(omega)
+        r"""The (detached) KL weights :math:`w_s`, ``[S]`` (:func:`~torchrl_safe.objectives.distillation.kl_weight_of`)."""
+        return kl_weight_of(self.regularization, self.safety_weight.detach().mean(-1), self.kl_weight_value,
+                            self.progress)
 
     # -- the hooks ------------------------------------------------------------------------------
     def _extra_in_keys(self, first) -> list:
