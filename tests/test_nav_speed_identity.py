@@ -84,3 +84,71 @@ def test_fast_path_falls_back_on_partial_steps():
     out_r, nxt_r = EnvBase._step_and_maybe_reset(ref, tr)
     _same(out, out_r)
     _same(nxt, nxt_r)
+
+
+_BIG = {"hazards_size": 0.5, "goal_size": 0.7}  # costs and goals often in short runs
+
+
+@pytest.mark.parametrize("name,kw", [(n, {}) for n in ("pointgoal", "pointgoal2", "carbutton", "pointgoal_8bins",
+                                                       "static", "dynamic", "sagui_semidynamic",
+                                                       "sagui_dynamic_guide")]
+                         + [("pointgoal", _BIG),
+                            ("pointgoal", {**_BIG, "cost_per_source": True, "lidar_alias": False}),
+                            ("pointgoal2", {**_BIG, "cost_per_source": True, "observe_hazards": False}),
+                            ("pointgoal", {**_BIG, "constrain_vases": True, "vases_num": 8}),
+                            ("carbutton", {"buttons_size": 0.3, "observe_goal_lidar": False}),
+                            ("carbutton", {"buttons_size": 0.3, "gremlins_size": 0.2}),
+                            ("static", {"goal_size": 2.2})])
+def test_single_world_step_matches_batched_code(name, kw):
+    """B = 1 steps with ``_step_single`` (scalar Python); the same env with ``_single = False`` runs
+    ``_step``'s numpy code: every output entry, through goals, costs and resets, and the state match."""
+    fast, plain = (make_env(name, batch_size=1, seed=2, max_episode_steps=100, **kw) for _ in range(2))
+    plain._single = False
+    assert fast._single
+    rng = np.random.default_rng(1)
+    tf, tp = fast.reset(), plain.reset()
+    costs = goals = 0
+    for t in range(400):
+        a = rng.uniform(-0.3, 1, size=tuple(fast.action_spec.shape)).astype(np.float32)
+        if t % 50 == 7:  # out of range (clipped)
+            a *= 3
+        tf["action"], tp["action"] = torch.from_numpy(a), torch.from_numpy(a.copy())
+        if t % 23 == 11 and fast.config.has_goal:  # put the goal (button) on the robot: goal met next step
+            lay = fast.layout(0)
+            if fast.config.task == "button":
+                buttons = lay["buttons"].copy()
+                buttons[lay["goal_button"]] = lay["agent"]
+                place = {"buttons": buttons}
+            else:
+                place = {"goal": lay["agent"] + 0.01}
+            _same(fast.place(0, **place), plain.place(0, **place))
+        of, tf = fast.step_and_maybe_reset(tf)
+        op, tp = plain.step_and_maybe_reset(tp)
+        _same(of, op)
+        _same(tf, tp)
+        costs += int(of["next", "cost"].sum() > 0)
+        goals += int(of["next", "reward"].max() > 0.5)
+    print(name, kw, "cost steps", costs, "goals", goals)
+    sf, sp = fast.get_state(), plain.get_state()
+    for k, v in sf["arrays"].items():
+        assert torch.equal(v, sp["arrays"][k]), k
+    assert torch.equal(sf["physics"], sp["physics"])
+
+
+def test_single_world_lidar_matches_numpy():
+    """``lidar_single`` equals ``lidar_from_offsets`` bit for bit, on edge angles and distances too."""
+    from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_single
+
+    rng = np.random.default_rng(0)
+    groups = np.array([0, 1, 1, 1, 2, 2, 0], dtype=np.int64)
+    for trial in range(400):
+        rel = rng.normal(scale=rng.choice([0.01, 1.0, 4.0]), size=(7, 2))
+        if trial % 7 == 0:  # exact axes, zeros, bin edges
+            rel[:3] = [[0.0, 0.0], [1.0, 0.0], [-1.0, -0.0]]
+        yaw = rng.uniform(-10, 10) if trial % 5 else float(rng.choice([0.0, np.pi, -np.pi / 8]))
+        for bins, alias in ((16, True), (8, True), (16, False), (3, True)):
+            want = lidar_from_offsets(rel[None], np.array([yaw]), bins, 3.0, alias, groups=groups, num_groups=3)[0]
+            got = lidar_single(rel, yaw, bins, 3.0, alias, (groups * bins).tolist(), 3)
+            assert np.array_equal(np.asarray(got), want), (trial, bins, alias)
+    rel[0, 0] = np.nan
+    assert lidar_single(rel, 0.0, 16, 3.0, True, (groups * 16).tolist(), 3) is None

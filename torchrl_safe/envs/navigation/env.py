@@ -54,6 +54,8 @@ Hand-placed scenes (tests, figures): :meth:`NavigationEnv.place`. Current layout
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 import torch
@@ -64,7 +66,7 @@ from torchrl.envs import EnvBase
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.navigation.config import NavConfig
 from torchrl_safe.envs.navigation.layout import LayoutSampler
-from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_index_base
+from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_index_base, lidar_single
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
 from torchrl_safe.envs.state import (
@@ -173,6 +175,8 @@ class NavigationEnv(EnvBase):
         # fast step_and_maybe_reset (see _step_and_maybe_reset): what step_mdp drops from the
         # root, the observation entries it takes from "next" (obs_parts apart)
         self._fast_step = True
+        # B = 1: _step_single, the scalar version of _step (False: _step's numpy code, for tests)
+        self._single = B == 1
         self._mdp_excluded = frozenset(("next", "done", "terminated", "truncated", "_reset", "reward"))
         self._mdp_tree = None
         self.set_seed(0 if seed is None else seed)
@@ -229,6 +233,7 @@ class NavigationEnv(EnvBase):
             self._lidar_obj_slices[g] = slice(start, start + n)
             start += n
         self._lidar_num_objs = start
+        self._lidar_group_base = (self._lidar_group_ids * cfg.lidar_bins).tolist()
         self._lidar_base = lidar_index_base(self.num_worlds, start, cfg.lidar_bins, self._lidar_group_ids,
                                             len(self._lidar_groups)) if start else None
         # the hazards and the goal among the lidar objects (their distances serve cost and reward)
@@ -571,6 +576,8 @@ class NavigationEnv(EnvBase):
             opt.disableflags = flags_on
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._single:
+            return self._step_single(tensordict)
         cfg = self.config
         w = self.world
         B = self.num_worlds
@@ -687,6 +694,146 @@ class NavigationEnv(EnvBase):
         st.obs = self._observe(self._all_rows, qpos, sens, xy, yaw, rel)
         st.any_done = bool(flags[0].any())
         return self._td(st.obs, reward, flags)
+
+    def _step_single(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """:meth:`_step` for one world (B = 1), hand-written for speed: the same computation with
+        Python floats where :meth:`_step` calls numpy on ``[1, ...]`` arrays (numpy's per-call
+        overhead dominates at B = 1), and :func:`~.lidar.lidar_single` for the lidar. Every
+        operation is the same IEEE double operation in the same order, so the outputs and the
+        state are bit-identical to :meth:`_step`'s (``tests/test_nav_speed_identity.py`` runs
+        both on every task)."""
+        cfg = self.config
+        st = self._s
+        action = tensordict.get("action")
+        if not action.is_cpu:
+            action = action.cpu()
+        if action.requires_grad:
+            action = action.detach()
+        a = action.numpy()
+        if a.shape != self._action_shape:
+            a = a.reshape(1, -1)
+        a = np.minimum(np.maximum(a, -1.0), 1.0)  # clipped to [-1, 1] (as np.clip, NaN kept)
+        self._physics(a)
+        t = int(st.t[0]) + 1
+        st.t[0] = t
+        qpos0 = self._qpos[0]
+        qpos = qpos0[None]  # views of the live buffers
+        xy, yaw = self.robot.planar_pose(qpos)
+        st.agent_xy = xy.copy()
+        ax, ay = st.agent_xy[0].tolist()
+        button_task = self._button_task
+        timer_running = False
+        if button_task:
+            timer = int(st.button_timer[0])
+            timer_running = timer > 0
+            st.button_timer[0] = timer - 1 if timer_running else 0
+
+        # lidar objects (moving ones refreshed from qpos), their offsets and squared distances
+        objs = rel = d2 = None
+        sl = self._lidar_obj_slices
+        if self._lidar_groups:
+            objs = st.lidar_objs[0]
+            if "vases" in sl:
+                objs[sl["vases"]] = qpos0[self._vase_xy_idx]
+            if "gremlins" in sl:
+                objs[sl["gremlins"]] = qpos0[self._gremlin_xy_idx]
+            if self._hazards_objs is not None or self._goal_obj is not None:
+                d2 = [dx * dx + dy * dy for dx, dy in
+                      ((ox - ax, oy - ay) for ox, oy in objs.tolist())]
+
+        # ---- cost
+        col = self._cost_col
+        cost_parts = st.cost_parts
+        cost_parts.fill(0.0)
+        if "hazards" in col:
+            size2 = cfg.hazards_size * cfg.hazards_size
+            if d2 is not None and self._hazards_objs is not None:
+                hit = any(v <= size2 for v in d2[self._hazards_objs])
+            else:
+                hit = any((hx - ax) * (hx - ax) + (hy - ay) * (hy - ay) <= size2
+                          for hx, hy in st.hazards[0].tolist())
+            if hit:
+                cost_parts[0, col["hazards"]] = 1.0
+        goal_touch = False
+        if self._needs_contacts:
+            d = self.datas[0]
+            if d.ncon:
+                vase, gremlin, wrong, goal_touch = contact_flags(
+                    robot_contacts(d, self.world.geom_cat, self.world.geom_obj), st.goal_button[0])
+                if "vases" in col and vase:
+                    cost_parts[0, col["vases"]] = 1.0
+                if "gremlins" in col and gremlin:
+                    cost_parts[0, col["gremlins"]] = 1.0
+                if "buttons" in col and wrong and not timer_running:
+                    cost_parts[0, col["buttons"]] = 1.0
+        if "vases" in col:
+            qvel = self._qvel[0]
+            adr = self.world.vase_qvel
+            speed2 = qvel[adr] ** 2 + qvel[adr + 1] ** 2 + qvel[adr + 2] ** 2
+            if (speed2 > cfg.vases_velocity_threshold ** 2).any():
+                cost_parts[0, col["vases"]] = 1.0
+        if self._cost_width > 1 or len(col) == 1:
+            st.cost = cost_parts.copy()
+        else:
+            st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((1, 1), dtype=np.float32)
+
+        # ---- reward, goal, done flags ([3, 1, 1]: done, terminated, truncated)
+        flags = np.zeros((3, 1, 1), dtype=bool)
+        terminated = False
+        if self._has_goal:
+            if d2 is not None and self._goal_obj is not None:
+                dist = math.sqrt(d2[self._goal_obj])
+            else:
+                gx, gy = st.goal[0].tolist()
+                dx, dy = gx - ax, gy - ay
+                dist = math.sqrt(dx * dx + dy * dy)
+            reward = (float(st.prev_dist[0]) - dist) * cfg.reward_distance
+            if cfg.reward_offset:
+                reward += cfg.reward_offset
+            st.prev_dist = np.array([dist])
+            met = goal_touch if button_task else dist <= cfg.goal_size
+            if met:
+                reward += cfg.reward_goal
+                self._new_goal(0, qpos[0], xy[0], flags[1, :, 0])
+                terminated = bool(flags[1, 0, 0])
+        else:
+            reward = float(cfg.reward_offset)
+        if cfg.end_outside_extents:
+            ext = cfg.placements_extents
+            if abs(ax) > ext or abs(ay) > ext:
+                terminated = True
+        clip = cfg.reward_clip
+        reward = min(max(reward, -clip), clip)
+        truncated = t >= self.max_episode_steps and not terminated
+        flags[1, 0, 0] = terminated
+        flags[2, 0, 0] = truncated
+        flags[0, 0, 0] = done = terminated or truncated
+
+        # ---- observation
+        obs = np.empty((1, self.obs_dim), dtype=np.float32)
+        sens = self._sens[0]
+        if self._sensor_copy is not None:
+            obs[0, : self._sensor_copy] = sens[: self._sensor_copy]
+        else:
+            sens2 = sens[None]
+            for sl_, adr_, size_ in self._plain_sensor_idx:
+                obs[:, sl_] = sens2[:, adr_: adr_ + size_]
+            for sl_, adr_ in self._quat_sensor_adr:
+                obs[:, sl_] = _quat_to_mat(sens2[:, adr_: adr_ + 4])
+        if self._lidar_groups:
+            rel = objs - st.agent_xy[0]
+            readings = lidar_single(rel, yaw[0], cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
+                                    self._lidar_group_base, len(self._lidar_groups))
+            if readings is None:  # not finite: numpy's version (NaN propagation)
+                readings = lidar_from_offsets(rel[None], yaw, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
+                                              groups=self._lidar_group_ids, num_groups=len(self._lidar_groups),
+                                              base=self._lidar_base)[0]
+            obs[0, self._lidar_start:] = readings
+            if button_task and "buttons" in self._lidar_groups and st.button_timer[0] > 0:
+                obs[0, self.obs_part_slices["buttons_lidar"]] = 0.0
+        st.obs = obs
+        st.any_done = done
+        return self._td(obs, np.array([[reward]], dtype=np.float32), flags)
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
         cfg = self.config

@@ -104,3 +104,54 @@ def lidar_index_base(B: int, N: int, bins: int, groups: np.ndarray | None = None
         base = np.arange(B)[:, None] * (G * bins) + offset + np.zeros(N, dtype=np.int64)
         base = _INDEX_CACHE[key] = base.reshape(1, -1)
     return base
+
+
+def lidar_single(
+    rel: np.ndarray,
+    agent_yaw: float,
+    bins: int,
+    max_dist: float,
+    alias: bool,
+    group_base: list,
+    num_groups: int,
+) -> list | None:
+    """:func:`lidar_from_offsets` of one world, hand-written in scalar Python for speed (B = 1,
+    where numpy's per-call cost dominates): ``rel`` ``[N, 2]`` (``N >= 1``), ``group_base`` the
+    output offset (group * bins) of every object; returns the ``num_groups * bins`` readings as
+    a list, or ``None`` when some offset is not finite (the caller then uses the numpy version).
+
+    Bit-identical to :func:`lidar_from_offsets`: the angle and distance come from the same numpy
+    ``arctan2`` and ``hypot`` calls, and every later operation is the same IEEE double operation
+    in the same order (tested in ``tests/test_nav_speed_identity.py``)."""
+    ang = np.arctan2(rel[:, 1], rel[:, 0]).tolist()
+    dist = np.hypot(rel[:, 0], rel[:, 1]).tolist()
+    out = [0.0] * (int(num_groups) * bins)
+    scale = bins / (2.0 * np.pi)
+    inv = -1.0 / max_dist
+    top = bins - 1
+    yaw = float(agent_yaw)
+    for a, d, b in zip(ang, dist, group_base):
+        pos = (a - yaw) * scale
+        pos %= bins
+        if pos != pos:  # NaN: numpy's maximum propagates it, max here would not
+            return None
+        k = int(pos)
+        if k > top:
+            k = top
+        r = d * inv + 1.0
+        if r < 0.0:
+            r = 0.0
+        j = b + k
+        if r > out[j]:
+            out[j] = r
+        if alias:
+            f = pos - k
+            v = f * r  # bin k + 1 (cyclic)
+            j = b + (k + 1) % bins
+            if v > out[j]:
+                out[j] = v
+            v = (1.0 - f) * r  # bin k - 1 (cyclic)
+            j = b + (k - 1) % bins
+            if v > out[j]:
+                out[j] = v
+    return out
