@@ -202,6 +202,9 @@ class NavigationEnv(EnvBase):
             self._aux_keys.append("goal_pos")
             self._aux_sizes.append(2)
         self._aux_width = sum(self._aux_sizes)
+        # _td_single's row: observation, aux entries, reward
+        self._single_sizes = [self.obs_dim] + self._aux_sizes + [1]
+        self._single_width = sum(self._single_sizes)
         self._cost_col = {c: j for j, c in enumerate(self._cost_sources)}
         self._out_device = torch.device("cpu")
         self.sensor_dim = self.robot.sensor_dim
@@ -536,12 +539,15 @@ class NavigationEnv(EnvBase):
         return self._td(self._s.obs.copy())
 
     # ------------------------------------------------------------------ step
-    def _physics(self, a: np.ndarray) -> None:
+    def _physics(self, a: np.ndarray | None) -> None:
         """One env step of every world: ``nsub`` physics substeps, then ``mj_forward``.
 
         As Safety-Gym: the ``mj_forward`` makes the sensors and contacts describe the state after
         the last substep (``mj_step`` computes them before integrating). The substeps skip the
         sensors (their readings would be discarded)."""
+        if a is not None:  # (None: the controls are already in place)
+            for ctrl, row in zip(self._ctrl, a):
+                ctrl[:] = row
         m, nsub = self.model, self.n_substeps
         step, forward = mujoco.mj_step, mujoco.mj_forward
         opt = m.opt
@@ -549,8 +555,7 @@ class NavigationEnv(EnvBase):
         flags_off = flags_on | _SENSOR_BIT
         try:
             if self.config.gremlins_num:  # the gremlin mocaps move before every substep
-                for i, (d, ctrl, row) in enumerate(zip(self.datas, self._ctrl, a)):
-                    ctrl[:] = row
+                for i, d in enumerate(self.datas):
                     opt.disableflags = flags_off
                     for _ in range(nsub):
                         self._set_gremlin_mocaps(i)
@@ -564,8 +569,7 @@ class NavigationEnv(EnvBase):
                 step2 = mujoco.mj_step2
                 rest = nsub - 1
                 opt.disableflags = flags_off
-                for d, ctrl, row in zip(self.datas, self._ctrl, a):
-                    ctrl[:] = row
+                for d in self.datas:
                     step2(m, d)
                     if rest:
                         step(m, d, rest)
@@ -709,11 +713,9 @@ class NavigationEnv(EnvBase):
             action = action.cpu()
         if action.requires_grad:
             action = action.detach()
-        a = action.numpy()
-        if a.shape != self._action_shape:
-            a = a.reshape(1, -1)
-        a = np.minimum(np.maximum(a, -1.0), 1.0)  # clipped to [-1, 1] (as np.clip, NaN kept)
-        self._physics(a)
+        # clipped to [-1, 1] as _step's np.minimum(np.maximum(a, -1), 1) (max/min keep a NaN here too)
+        self._ctrl[0][:] = [min(max(v, -1.0), 1.0) for v in action.numpy().reshape(-1).tolist()]
+        self._physics(None)
         t = int(st.t[0]) + 1
         st.t[0] = t
         qpos0 = self._qpos[0]
@@ -809,8 +811,9 @@ class NavigationEnv(EnvBase):
         flags[2, 0, 0] = truncated
         flags[0, 0, 0] = done = terminated or truncated
 
-        # ---- observation
-        obs = np.empty((1, self.obs_dim), dtype=np.float32)
+        # ---- observation, then the aux entries and the reward, in one float32 row (see _td_single)
+        buf = np.empty((1, self._single_width), dtype=np.float32)
+        obs = buf[:, : self.obs_dim]
         sens = self._sens[0]
         if self._sensor_copy is not None:
             obs[0, : self._sensor_copy] = sens[: self._sensor_copy]
@@ -828,12 +831,44 @@ class NavigationEnv(EnvBase):
                 readings = lidar_from_offsets(rel[None], yaw, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
                                               groups=self._lidar_group_ids, num_groups=len(self._lidar_groups),
                                               base=self._lidar_base)[0]
-            obs[0, self._lidar_start:] = readings
             if button_task and "buttons" in self._lidar_groups and st.button_timer[0] > 0:
-                obs[0, self.obs_part_slices["buttons_lidar"]] = 0.0
+                readings = list(readings)
+                part = self.obs_part_slices["buttons_lidar"]
+                readings[part.start - self._lidar_start: part.stop - self._lidar_start] = [0.0] * (part.stop - part.start)
+        else:
+            readings = []
+        aux = st.cost[0].tolist() + st.cost_parts[0].tolist() + [ax, ay]
+        if self._has_goal:
+            aux += st.goal[0].tolist()
+        aux.append(reward)
+        # (float64 values cast to float32 on assignment, as _td's concatenate and astype do)
+        buf[0, self._lidar_start:] = readings + aux if type(readings) is list else np.concatenate((readings, aux))
         st.obs = obs
         st.any_done = done
-        return self._td(obs, np.array([[reward]], dtype=np.float32), flags)
+        return self._td_single(buf, flags)
+
+    def _td_single(self, buf: np.ndarray, flags: np.ndarray) -> TensorDictBase:
+        """:meth:`_td` for one world, hand-written for speed: ``buf`` ``[1, D + aux + 1]`` holds the
+        observation, the aux entries and the reward; its entries are views of one tensor (all
+        contiguous, as B = 1 rows are) instead of three buffers' (same values, dtypes, shapes)."""
+        B = self._bsize
+        pieces = torch.from_numpy(buf).split_with_sizes(self._single_sizes, -1)
+        obs_t = pieces[0]
+        src = {"observation": obs_t}
+        if self.with_obs_parts:
+            src["obs_parts"] = TensorDict._new_unsafe(
+                dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
+                batch_size=B, device=self._out_device, nested=False,
+            )
+        src.update(zip(self._aux_keys, pieces[1:-1]))
+        src["reward"] = pieces[-1]
+        src["done"] = torch.from_numpy(flags[0])
+        src["terminated"] = torch.from_numpy(flags[1])
+        src["truncated"] = torch.from_numpy(flags[2])
+        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
+        if self._move_out:
+            td = td.to(self.device)
+        return td
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
         cfg = self.config
