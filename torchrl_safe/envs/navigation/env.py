@@ -131,6 +131,7 @@ class NavigationEnv(EnvBase):
         self.world = World(cfg)
         self.robot = self.world.robot
         self.model = self.world.model
+        self._opt = self.model.opt  # (a new wrapper object on every access)
         self.sampler = LayoutSampler(cfg)
         self.step_dt = self.model.opt.timestep * self.n_substeps
         B = self.num_worlds = int(batch_size[0])
@@ -550,7 +551,7 @@ class NavigationEnv(EnvBase):
                 ctrl[:] = row
         m, nsub = self.model, self.n_substeps
         step, forward = mujoco.mj_step, mujoco.mj_forward
-        opt = m.opt
+        opt = self._opt
         flags_on = opt.disableflags
         flags_off = flags_on | _SENSOR_BIT
         try:
@@ -708,14 +709,29 @@ class NavigationEnv(EnvBase):
         both on every task)."""
         cfg = self.config
         st = self._s
-        action = tensordict.get("action")
+        action = tensordict._tensordict.get("action") if type(tensordict) is TensorDict else None
+        if action is None:
+            action = tensordict.get("action")
         if not action.is_cpu:
             action = action.cpu()
-        if action.requires_grad:
-            action = action.detach()
         # clipped to [-1, 1] as _step's np.minimum(np.maximum(a, -1), 1) (max/min keep a NaN here too)
-        self._ctrl[0][:] = [min(max(v, -1.0), 1.0) for v in action.numpy().reshape(-1).tolist()]
-        self._physics(None)
+        row = action.tolist()
+        row = row[0] if action.shape == self._action_shape else action.reshape(-1).tolist()
+        self._ctrl[0][:] = [min(max(v, -1.0), 1.0) for v in row]
+        if self.config.gremlins_num:
+            self._physics(None)
+        else:  # _physics for one world without gremlins, inlined
+            m, d, opt = self.model, self.datas[0], self._opt
+            flags_on = opt.disableflags
+            try:
+                opt.disableflags = flags_on | _SENSOR_BIT
+                mujoco.mj_step2(m, d)
+                if self.n_substeps > 1:
+                    mujoco.mj_step(m, d, self.n_substeps - 1)
+                opt.disableflags = flags_on
+                mujoco.mj_forward(m, d)
+            finally:
+                opt.disableflags = flags_on
         t = int(st.t[0]) + 1
         st.t[0] = t
         qpos0 = self._qpos[0]

@@ -123,17 +123,15 @@ def lidar_single(
     Bit-identical to :func:`lidar_from_offsets`: the angle and distance come from the same numpy
     ``arctan2`` and ``hypot`` calls, and every later operation is the same IEEE double operation
     in the same order (tested in ``tests/test_nav_speed_identity.py``)."""
-    ang = np.arctan2(rel[:, 1], rel[:, 0]).tolist()
-    dist = np.hypot(rel[:, 0], rel[:, 1]).tolist()
+    rx, ry = rel[:, 0], rel[:, 1]
     out = [0.0] * (int(num_groups) * bins)
     scale = bins / (2.0 * np.pi)
     inv = -1.0 / max_dist
     top = bins - 1
     yaw = float(agent_yaw)
-    for a, d, b in zip(ang, dist, group_base):
-        pos = (a - yaw) * scale
-        pos %= bins
-        if pos != pos:  # NaN: numpy's maximum propagates it, max here would not
+    for a, d, b in zip(np.arctan2(ry, rx).tolist(), np.hypot(rx, ry).tolist(), group_base):
+        pos = (a - yaw) * scale % bins
+        if pos != pos:  # NaN: numpy's maximum propagates it, the comparisons here would not
             return None
         k = int(pos)
         if k > top:
@@ -147,11 +145,11 @@ def lidar_single(
         if alias:
             f = pos - k
             v = f * r  # bin k + 1 (cyclic)
-            j = b + (k + 1) % bins
+            j = b + (k + 1 if k < top else 0)
             if v > out[j]:
                 out[j] = v
             v = (1.0 - f) * r  # bin k - 1 (cyclic)
-            j = b + (k - 1) % bins
+            j = b + (k - 1 if k else top)
             if v > out[j]:
                 out[j] = v
     return out
