@@ -547,7 +547,7 @@ class NavigationEnv(EnvBase):
         the last substep (``mj_step`` computes them before integrating). The substeps skip the
         sensors (their readings would be discarded)."""
         if a is not None:  # (None: the controls are already in place)
-            for ctrl, row in zip(self._ctrl, a):
+            for ctrl, row in zip(self._ctrl, a.tolist()):  # (lists: faster than numpy rows)
                 ctrl[:] = row
         m, nsub = self.model, self.n_substeps
         step, forward = mujoco.mj_step, mujoco.mj_forward

@@ -69,8 +69,11 @@ def lidar_from_offsets(
     pos = np.arctan2(ry, rx) - np.asarray(agent_yaw)[:, None]
     pos *= bins / (2.0 * np.pi)
     pos %= bins
-    k = pos.astype(np.int64)
-    np.minimum(k, bins - 1, out=k)
+    # the bin as a float (floor is the truncation of pos >= 0; NaN stays NaN, as astype's garbage
+    # index is the same either way), so that pos - k below is a float-float subtraction
+    kf = np.floor(pos)
+    np.minimum(kf, bins - 1, out=kf)
+    k = kf.astype(np.int64)
     reading = np.hypot(rx, ry)  # -> max(0, max_dist - dist) / max_dist, in place
     reading *= -1.0 / max_dist
     reading += 1.0
@@ -81,7 +84,8 @@ def lidar_from_offsets(
     if alias:  # one unbuffered maximum over the bin and both neighbours of every object
         # bins k, k + 1, k - 1 (cyclic) with weights 1, f, 1 - f: f * (0, 1, -1) + (1, 0, 1) is
         # exactly (1, f, 1 - f), and reading * weight exactly the products of the plain form
-        f = (pos - k).reshape(1, -1)
+        pos -= kf  # f
+        f = pos.reshape(1, -1)
         k3 = k.reshape(1, -1) + _NEIGHBOURS  # [3, B * N]
         k3 %= bins
         k3 += base
