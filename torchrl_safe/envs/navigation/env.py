@@ -60,6 +60,8 @@ import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase, is_tensor_collection
+from tensordict import _td as _td_module
+from tensordict._td import _StringOnlyDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
@@ -96,6 +98,25 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
     ], axis=1)
+
+
+def _plain_td(src: dict, batch_size: torch.Size, device: torch.device) -> TensorDict:
+    """``TensorDict._new_unsafe(src, batch_size=batch_size, device=device, nested=False)`` for a dict
+    of tensors (or tensordicts) already of that batch size and device, hand-written for speed: the
+    same four attributes, without ``_new_unsafe``'s checks for torch.compile, MPS and nested dicts
+    (it is used when tensordict checks its invariants)."""
+    if _td_module._CHECK_INVARIANTS:
+        return TensorDict._new_unsafe(src, batch_size=batch_size, device=device, nested=False)
+    td = _new_td(TensorDict)
+    td._device = device
+    td._tensordict = entries = _StringOnlyDict()
+    entries.update(src)
+    td._batch_size = batch_size
+    td._td_dim_names = None
+    return td
+
+
+_new_td = TensorDict.__new__
 
 
 class _State:
@@ -381,10 +402,8 @@ class NavigationEnv(EnvBase):
         obs_t = torch.from_numpy(obs)
         src = {"observation": obs_t}
         if self.with_obs_parts:
-            src["obs_parts"] = TensorDict._new_unsafe(
-                dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
-                batch_size=B, device=self._out_device, nested=False,
-            )
+            src["obs_parts"] = _plain_td(dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
+                                         B, self._out_device)
         # cost, cost_<source>..., agent_pos, goal_pos: one float32 buffer, split into views
         parts = (st.cost, st.cost_parts, st.agent_xy, st.goal) if self._has_goal else \
             (st.cost, st.cost_parts, st.agent_xy)
@@ -397,7 +416,7 @@ class NavigationEnv(EnvBase):
         src["done"] = torch.from_numpy(flags[0])
         src["terminated"] = torch.from_numpy(flags[1])
         src["truncated"] = torch.from_numpy(flags[2])
-        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
+        td = _plain_td(src, B, self._out_device)
         if self._move_out:
             td = td.to(self.device)
         return td
@@ -470,13 +489,13 @@ class NavigationEnv(EnvBase):
                 parts = {} if parts is None else dict(parts._tensordict)
                 for leaf in leaves:
                     parts[leaf] = sub[leaf]
-                src[key] = TensorDict._new_unsafe(parts, batch_size=B, device=dev, nested=False)
+                src[key] = _plain_td(parts, B, dev)
             else:
                 parts = parts.copy()
                 for leaf in leaves:
                     parts._set_str(leaf, sub[leaf], validated=True, inplace=False, non_blocking=False)
                 src[key] = parts
-        out = TensorDict._new_unsafe(src, batch_size=B, device=dev, nested=False)
+        out = _plain_td(src, B, dev)
         if self._s.any_done:
             out = self.maybe_reset(out)
         return tensordict, out
@@ -872,16 +891,14 @@ class NavigationEnv(EnvBase):
         obs_t = pieces[0]
         src = {"observation": obs_t}
         if self.with_obs_parts:
-            src["obs_parts"] = TensorDict._new_unsafe(
-                dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
-                batch_size=B, device=self._out_device, nested=False,
-            )
+            src["obs_parts"] = _plain_td(dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
+                                         B, self._out_device)
         src.update(zip(self._aux_keys, pieces[1:-1]))
         src["reward"] = pieces[-1]
         src["done"] = torch.from_numpy(flags[0])
         src["terminated"] = torch.from_numpy(flags[1])
         src["truncated"] = torch.from_numpy(flags[2])
-        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
+        td = _plain_td(src, B, self._out_device)
         if self._move_out:
             td = td.to(self.device)
         return td
