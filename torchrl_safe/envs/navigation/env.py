@@ -10,8 +10,13 @@ Speed (issue 15): the env overrides torchrl's ``_step_and_maybe_reset`` with a p
 specialised to its own keys (the same result as ``EnvBase``'s ``step`` + ``step_mdp`` +
 ``maybe_reset``, entry by entry and in key order; anything unusual in the input goes through
 torchrl's generic path), and the lidar offsets of every object are computed once per step and
-shared by the hazard cost and the goal distance. Outputs are bit-identical to the code before
-this work (``tests/test_nav_speed_identity.py``).
+shared by the hazard cost and the goal distance. With one world (B = 1), where numpy's per-call
+cost dominates, a step goes through :meth:`NavigationEnv._step_single`, hand-written scalar
+Python (Python floats, :func:`~.lidar.lidar_single`, one float32 row for the observation, aux
+entries and reward); B > 1 runs the numpy code of :meth:`NavigationEnv._step`. Output
+tensordicts are built by ``_plain_td`` (a hand-written ``TensorDict._new_unsafe``). Outputs
+are bit-identical to the code before this work, and ``_step_single``'s to ``_step``'s, on every
+task (``tests/test_nav_speed_identity.py``).
 
 Output entries (``[B, ...]``; all in the specs):
 
