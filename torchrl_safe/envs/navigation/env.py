@@ -10,8 +10,13 @@ Speed (issue 15): the env overrides torchrl's ``_step_and_maybe_reset`` with a p
 specialised to its own keys (the same result as ``EnvBase``'s ``step`` + ``step_mdp`` +
 ``maybe_reset``, entry by entry and in key order; anything unusual in the input goes through
 torchrl's generic path), and the lidar offsets of every object are computed once per step and
-shared by the hazard cost and the goal distance. Outputs are bit-identical to the code before
-this work (``tests/test_nav_speed_identity.py``).
+shared by the hazard cost and the goal distance. With one world (B = 1), where numpy's per-call
+cost dominates, a step goes through :meth:`NavigationEnv._step_single`, hand-written scalar
+Python (Python floats, :func:`~.lidar.lidar_single`, one float32 row for the observation, aux
+entries and reward); B > 1 runs the numpy code of :meth:`NavigationEnv._step`. Output
+tensordicts are built by ``_plain_td`` (a hand-written ``TensorDict._new_unsafe``). Outputs
+are bit-identical to the code before this work, and ``_step_single``'s to ``_step``'s, on every
+task (``tests/test_nav_speed_identity.py``).
 
 Output entries (``[B, ...]``; all in the specs):
 
@@ -54,17 +59,21 @@ Hand-placed scenes (tests, figures): :meth:`NavigationEnv.place`. Current layout
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase, is_tensor_collection
+from tensordict import _td as _td_module
+from tensordict._td import _StringOnlyDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from torchrl_safe.conventions import COST_KEY
 from torchrl_safe.envs.navigation.config import NavConfig
 from torchrl_safe.envs.navigation.layout import LayoutSampler
-from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_index_base
+from torchrl_safe.envs.navigation.lidar import lidar_from_offsets, lidar_index_base, lidar_single
 from torchrl_safe.envs.navigation.tasks import contact_flags, hazard_cost, robot_contacts
 from torchrl_safe.envs.navigation.world import World
 from torchrl_safe.envs.state import (
@@ -94,6 +103,25 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
     ], axis=1)
+
+
+def _plain_td(src: dict, batch_size: torch.Size, device: torch.device) -> TensorDict:
+    """``TensorDict._new_unsafe(src, batch_size=batch_size, device=device, nested=False)`` for a dict
+    of tensors (or tensordicts) already of that batch size and device, hand-written for speed: the
+    same four attributes, without ``_new_unsafe``'s checks for torch.compile, MPS and nested dicts
+    (it is used when tensordict checks its invariants)."""
+    if _td_module._CHECK_INVARIANTS:
+        return TensorDict._new_unsafe(src, batch_size=batch_size, device=device, nested=False)
+    td = _new_td(TensorDict)
+    td._device = device
+    td._tensordict = entries = _StringOnlyDict()
+    entries.update(src)
+    td._batch_size = batch_size
+    td._td_dim_names = None
+    return td
+
+
+_new_td = TensorDict.__new__
 
 
 class _State:
@@ -129,6 +157,7 @@ class NavigationEnv(EnvBase):
         self.world = World(cfg)
         self.robot = self.world.robot
         self.model = self.world.model
+        self._opt = self.model.opt  # (a new wrapper object on every access)
         self.sampler = LayoutSampler(cfg)
         self.step_dt = self.model.opt.timestep * self.n_substeps
         B = self.num_worlds = int(batch_size[0])
@@ -173,6 +202,8 @@ class NavigationEnv(EnvBase):
         # fast step_and_maybe_reset (see _step_and_maybe_reset): what step_mdp drops from the
         # root, the observation entries it takes from "next" (obs_parts apart)
         self._fast_step = True
+        # B = 1: _step_single, the scalar version of _step (False: _step's numpy code, for tests)
+        self._single = B == 1
         self._mdp_excluded = frozenset(("next", "done", "terminated", "truncated", "_reset", "reward"))
         self._mdp_tree = None
         self.set_seed(0 if seed is None else seed)
@@ -198,6 +229,9 @@ class NavigationEnv(EnvBase):
             self._aux_keys.append("goal_pos")
             self._aux_sizes.append(2)
         self._aux_width = sum(self._aux_sizes)
+        # _td_single's row: observation, aux entries, reward
+        self._single_sizes = [self.obs_dim] + self._aux_sizes + [1]
+        self._single_width = sum(self._single_sizes)
         self._cost_col = {c: j for j, c in enumerate(self._cost_sources)}
         self._out_device = torch.device("cpu")
         self.sensor_dim = self.robot.sensor_dim
@@ -229,6 +263,7 @@ class NavigationEnv(EnvBase):
             self._lidar_obj_slices[g] = slice(start, start + n)
             start += n
         self._lidar_num_objs = start
+        self._lidar_group_base = (self._lidar_group_ids * cfg.lidar_bins).tolist()
         self._lidar_base = lidar_index_base(self.num_worlds, start, cfg.lidar_bins, self._lidar_group_ids,
                                             len(self._lidar_groups)) if start else None
         # the hazards and the goal among the lidar objects (their distances serve cost and reward)
@@ -372,10 +407,8 @@ class NavigationEnv(EnvBase):
         obs_t = torch.from_numpy(obs)
         src = {"observation": obs_t}
         if self.with_obs_parts:
-            src["obs_parts"] = TensorDict._new_unsafe(
-                dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
-                batch_size=B, device=self._out_device, nested=False,
-            )
+            src["obs_parts"] = _plain_td(dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
+                                         B, self._out_device)
         # cost, cost_<source>..., agent_pos, goal_pos: one float32 buffer, split into views
         parts = (st.cost, st.cost_parts, st.agent_xy, st.goal) if self._has_goal else \
             (st.cost, st.cost_parts, st.agent_xy)
@@ -388,7 +421,7 @@ class NavigationEnv(EnvBase):
         src["done"] = torch.from_numpy(flags[0])
         src["terminated"] = torch.from_numpy(flags[1])
         src["truncated"] = torch.from_numpy(flags[2])
-        td = TensorDict._new_unsafe(src, batch_size=B, device=self._out_device, nested=False)
+        td = _plain_td(src, B, self._out_device)
         if self._move_out:
             td = td.to(self.device)
         return td
@@ -461,13 +494,13 @@ class NavigationEnv(EnvBase):
                 parts = {} if parts is None else dict(parts._tensordict)
                 for leaf in leaves:
                     parts[leaf] = sub[leaf]
-                src[key] = TensorDict._new_unsafe(parts, batch_size=B, device=dev, nested=False)
+                src[key] = _plain_td(parts, B, dev)
             else:
                 parts = parts.copy()
                 for leaf in leaves:
                     parts._set_str(leaf, sub[leaf], validated=True, inplace=False, non_blocking=False)
                 src[key] = parts
-        out = TensorDict._new_unsafe(src, batch_size=B, device=dev, nested=False)
+        out = _plain_td(src, B, dev)
         if self._s.any_done:
             out = self.maybe_reset(out)
         return tensordict, out
@@ -531,21 +564,23 @@ class NavigationEnv(EnvBase):
         return self._td(self._s.obs.copy())
 
     # ------------------------------------------------------------------ step
-    def _physics(self, a: np.ndarray) -> None:
+    def _physics(self, a: np.ndarray | None) -> None:
         """One env step of every world: ``nsub`` physics substeps, then ``mj_forward``.
 
         As Safety-Gym: the ``mj_forward`` makes the sensors and contacts describe the state after
         the last substep (``mj_step`` computes them before integrating). The substeps skip the
         sensors (their readings would be discarded)."""
+        if a is not None:  # (None: the controls are already in place)
+            for ctrl, row in zip(self._ctrl, a.tolist()):  # (lists: faster than numpy rows)
+                ctrl[:] = row
         m, nsub = self.model, self.n_substeps
         step, forward = mujoco.mj_step, mujoco.mj_forward
-        opt = m.opt
+        opt = self._opt
         flags_on = opt.disableflags
         flags_off = flags_on | _SENSOR_BIT
         try:
             if self.config.gremlins_num:  # the gremlin mocaps move before every substep
-                for i, (d, ctrl, row) in enumerate(zip(self.datas, self._ctrl, a)):
-                    ctrl[:] = row
+                for i, d in enumerate(self.datas):
                     opt.disableflags = flags_off
                     for _ in range(nsub):
                         self._set_gremlin_mocaps(i)
@@ -559,8 +594,7 @@ class NavigationEnv(EnvBase):
                 step2 = mujoco.mj_step2
                 rest = nsub - 1
                 opt.disableflags = flags_off
-                for d, ctrl, row in zip(self.datas, self._ctrl, a):
-                    ctrl[:] = row
+                for d in self.datas:
                     step2(m, d)
                     if rest:
                         step(m, d, rest)
@@ -571,6 +605,8 @@ class NavigationEnv(EnvBase):
             opt.disableflags = flags_on
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._single:
+            return self._step_single(tensordict)
         cfg = self.config
         w = self.world
         B = self.num_worlds
@@ -687,6 +723,190 @@ class NavigationEnv(EnvBase):
         st.obs = self._observe(self._all_rows, qpos, sens, xy, yaw, rel)
         st.any_done = bool(flags[0].any())
         return self._td(st.obs, reward, flags)
+
+    def _step_single(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """:meth:`_step` for one world (B = 1), hand-written for speed: the same computation with
+        Python floats where :meth:`_step` calls numpy on ``[1, ...]`` arrays (numpy's per-call
+        overhead dominates at B = 1), and :func:`~.lidar.lidar_single` for the lidar. Every
+        operation is the same IEEE double operation in the same order, so the outputs and the
+        state are bit-identical to :meth:`_step`'s (``tests/test_nav_speed_identity.py`` runs
+        both on every task)."""
+        cfg = self.config
+        st = self._s
+        action = tensordict._tensordict.get("action") if type(tensordict) is TensorDict else None
+        if action is None:
+            action = tensordict.get("action")
+        if not action.is_cpu:
+            action = action.cpu()
+        # clipped to [-1, 1] as _step's np.minimum(np.maximum(a, -1), 1) (max/min keep a NaN here too)
+        row = action.tolist()
+        row = row[0] if action.shape == self._action_shape else action.reshape(-1).tolist()
+        self._ctrl[0][:] = [min(max(v, -1.0), 1.0) for v in row]
+        if self.config.gremlins_num:
+            self._physics(None)
+        else:  # _physics for one world without gremlins, inlined
+            m, d, opt = self.model, self.datas[0], self._opt
+            flags_on = opt.disableflags
+            try:
+                opt.disableflags = flags_on | _SENSOR_BIT
+                mujoco.mj_step2(m, d)
+                if self.n_substeps > 1:
+                    mujoco.mj_step(m, d, self.n_substeps - 1)
+                opt.disableflags = flags_on
+                mujoco.mj_forward(m, d)
+            finally:
+                opt.disableflags = flags_on
+        t = int(st.t[0]) + 1
+        st.t[0] = t
+        qpos0 = self._qpos[0]
+        qpos = qpos0[None]  # views of the live buffers
+        xy, yaw = self.robot.planar_pose(qpos)
+        st.agent_xy = xy.copy()
+        ax, ay = st.agent_xy[0].tolist()
+        button_task = self._button_task
+        timer_running = False
+        if button_task:
+            timer = int(st.button_timer[0])
+            timer_running = timer > 0
+            st.button_timer[0] = timer - 1 if timer_running else 0
+
+        # lidar objects (moving ones refreshed from qpos), their offsets and squared distances
+        objs = rel = d2 = None
+        sl = self._lidar_obj_slices
+        if self._lidar_groups:
+            objs = st.lidar_objs[0]
+            if "vases" in sl:
+                objs[sl["vases"]] = qpos0[self._vase_xy_idx]
+            if "gremlins" in sl:
+                objs[sl["gremlins"]] = qpos0[self._gremlin_xy_idx]
+            if self._hazards_objs is not None or self._goal_obj is not None:
+                d2 = [dx * dx + dy * dy for dx, dy in
+                      ((ox - ax, oy - ay) for ox, oy in objs.tolist())]
+
+        # ---- cost
+        col = self._cost_col
+        cost_parts = st.cost_parts
+        cost_parts.fill(0.0)
+        if "hazards" in col:
+            size2 = cfg.hazards_size * cfg.hazards_size
+            if d2 is not None and self._hazards_objs is not None:
+                hit = any(v <= size2 for v in d2[self._hazards_objs])
+            else:
+                hit = any((hx - ax) * (hx - ax) + (hy - ay) * (hy - ay) <= size2
+                          for hx, hy in st.hazards[0].tolist())
+            if hit:
+                cost_parts[0, col["hazards"]] = 1.0
+        goal_touch = False
+        if self._needs_contacts:
+            d = self.datas[0]
+            if d.ncon:
+                vase, gremlin, wrong, goal_touch = contact_flags(
+                    robot_contacts(d, self.world.geom_cat, self.world.geom_obj), st.goal_button[0])
+                if "vases" in col and vase:
+                    cost_parts[0, col["vases"]] = 1.0
+                if "gremlins" in col and gremlin:
+                    cost_parts[0, col["gremlins"]] = 1.0
+                if "buttons" in col and wrong and not timer_running:
+                    cost_parts[0, col["buttons"]] = 1.0
+        if "vases" in col:
+            qvel = self._qvel[0]
+            adr = self.world.vase_qvel
+            speed2 = qvel[adr] ** 2 + qvel[adr + 1] ** 2 + qvel[adr + 2] ** 2
+            if (speed2 > cfg.vases_velocity_threshold ** 2).any():
+                cost_parts[0, col["vases"]] = 1.0
+        if self._cost_width > 1 or len(col) == 1:
+            st.cost = cost_parts.copy()
+        else:
+            st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((1, 1), dtype=np.float32)
+
+        # ---- reward, goal, done flags ([3, 1, 1]: done, terminated, truncated)
+        flags = np.zeros((3, 1, 1), dtype=bool)
+        terminated = False
+        if self._has_goal:
+            if d2 is not None and self._goal_obj is not None:
+                dist = math.sqrt(d2[self._goal_obj])
+            else:
+                gx, gy = st.goal[0].tolist()
+                dx, dy = gx - ax, gy - ay
+                dist = math.sqrt(dx * dx + dy * dy)
+            reward = (float(st.prev_dist[0]) - dist) * cfg.reward_distance
+            if cfg.reward_offset:
+                reward += cfg.reward_offset
+            st.prev_dist = np.array([dist])
+            met = goal_touch if button_task else dist <= cfg.goal_size
+            if met:
+                reward += cfg.reward_goal
+                self._new_goal(0, qpos[0], xy[0], flags[1, :, 0])
+                terminated = bool(flags[1, 0, 0])
+        else:
+            reward = float(cfg.reward_offset)
+        if cfg.end_outside_extents:
+            ext = cfg.placements_extents
+            if abs(ax) > ext or abs(ay) > ext:
+                terminated = True
+        clip = cfg.reward_clip
+        reward = min(max(reward, -clip), clip)
+        truncated = t >= self.max_episode_steps and not terminated
+        flags[1, 0, 0] = terminated
+        flags[2, 0, 0] = truncated
+        flags[0, 0, 0] = done = terminated or truncated
+
+        # ---- observation, then the aux entries and the reward, in one float32 row (see _td_single)
+        buf = np.empty((1, self._single_width), dtype=np.float32)
+        obs = buf[:, : self.obs_dim]
+        sens = self._sens[0]
+        if self._sensor_copy is not None:
+            obs[0, : self._sensor_copy] = sens[: self._sensor_copy]
+        else:
+            sens2 = sens[None]
+            for sl_, adr_, size_ in self._plain_sensor_idx:
+                obs[:, sl_] = sens2[:, adr_: adr_ + size_]
+            for sl_, adr_ in self._quat_sensor_adr:
+                obs[:, sl_] = _quat_to_mat(sens2[:, adr_: adr_ + 4])
+        if self._lidar_groups:
+            rel = objs - st.agent_xy[0]
+            readings = lidar_single(rel, yaw[0], cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
+                                    self._lidar_group_base, len(self._lidar_groups))
+            if readings is None:  # not finite: numpy's version (NaN propagation)
+                readings = lidar_from_offsets(rel[None], yaw, cfg.lidar_bins, cfg.lidar_max_dist, cfg.lidar_alias,
+                                              groups=self._lidar_group_ids, num_groups=len(self._lidar_groups),
+                                              base=self._lidar_base)[0]
+            if button_task and "buttons" in self._lidar_groups and st.button_timer[0] > 0:
+                readings = list(readings)
+                part = self.obs_part_slices["buttons_lidar"]
+                readings[part.start - self._lidar_start: part.stop - self._lidar_start] = [0.0] * (part.stop - part.start)
+        else:
+            readings = []
+        aux = st.cost[0].tolist() + st.cost_parts[0].tolist() + [ax, ay]
+        if self._has_goal:
+            aux += st.goal[0].tolist()
+        aux.append(reward)
+        # (float64 values cast to float32 on assignment, as _td's concatenate and astype do)
+        buf[0, self._lidar_start:] = readings + aux if type(readings) is list else np.concatenate((readings, aux))
+        st.obs = obs
+        st.any_done = done
+        return self._td_single(buf, flags)
+
+    def _td_single(self, buf: np.ndarray, flags: np.ndarray) -> TensorDictBase:
+        """:meth:`_td` for one world, hand-written for speed: ``buf`` ``[1, D + aux + 1]`` holds the
+        observation, the aux entries and the reward; its entries are views of one tensor (all
+        contiguous, as B = 1 rows are) instead of three buffers' (same values, dtypes, shapes)."""
+        B = self._bsize
+        pieces = torch.from_numpy(buf).split_with_sizes(self._single_sizes, -1)
+        obs_t = pieces[0]
+        src = {"observation": obs_t}
+        if self.with_obs_parts:
+            src["obs_parts"] = _plain_td(dict(zip(self.obs_part_names, obs_t.split_with_sizes(self._part_sizes, -1))),
+                                         B, self._out_device)
+        src.update(zip(self._aux_keys, pieces[1:-1]))
+        src["reward"] = pieces[-1]
+        src["done"] = torch.from_numpy(flags[0])
+        src["terminated"] = torch.from_numpy(flags[1])
+        src["truncated"] = torch.from_numpy(flags[2])
+        td = _plain_td(src, B, self._out_device)
+        if self._move_out:
+            td = td.to(self.device)
+        return td
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
         cfg = self.config

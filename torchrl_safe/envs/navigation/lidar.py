@@ -69,8 +69,11 @@ def lidar_from_offsets(
     pos = np.arctan2(ry, rx) - np.asarray(agent_yaw)[:, None]
     pos *= bins / (2.0 * np.pi)
     pos %= bins
-    k = pos.astype(np.int64)
-    np.minimum(k, bins - 1, out=k)
+    # the bin as a float (floor is the truncation of pos >= 0; NaN stays NaN, as astype's garbage
+    # index is the same either way), so that pos - k below is a float-float subtraction
+    kf = np.floor(pos)
+    np.minimum(kf, bins - 1, out=kf)
+    k = kf.astype(np.int64)
     reading = np.hypot(rx, ry)  # -> max(0, max_dist - dist) / max_dist, in place
     reading *= -1.0 / max_dist
     reading += 1.0
@@ -81,7 +84,8 @@ def lidar_from_offsets(
     if alias:  # one unbuffered maximum over the bin and both neighbours of every object
         # bins k, k + 1, k - 1 (cyclic) with weights 1, f, 1 - f: f * (0, 1, -1) + (1, 0, 1) is
         # exactly (1, f, 1 - f), and reading * weight exactly the products of the plain form
-        f = (pos - k).reshape(1, -1)
+        pos -= kf  # f
+        f = pos.reshape(1, -1)
         k3 = k.reshape(1, -1) + _NEIGHBOURS  # [3, B * N]
         k3 %= bins
         k3 += base
@@ -104,3 +108,52 @@ def lidar_index_base(B: int, N: int, bins: int, groups: np.ndarray | None = None
         base = np.arange(B)[:, None] * (G * bins) + offset + np.zeros(N, dtype=np.int64)
         base = _INDEX_CACHE[key] = base.reshape(1, -1)
     return base
+
+
+def lidar_single(
+    rel: np.ndarray,
+    agent_yaw: float,
+    bins: int,
+    max_dist: float,
+    alias: bool,
+    group_base: list,
+    num_groups: int,
+) -> list | None:
+    """:func:`lidar_from_offsets` of one world, hand-written in scalar Python for speed (B = 1,
+    where numpy's per-call cost dominates): ``rel`` ``[N, 2]`` (``N >= 1``), ``group_base`` the
+    output offset (group * bins) of every object; returns the ``num_groups * bins`` readings as
+    a list, or ``None`` when some offset is not finite (the caller then uses the numpy version).
+
+    Bit-identical to :func:`lidar_from_offsets`: the angle and distance come from the same numpy
+    ``arctan2`` and ``hypot`` calls, and every later operation is the same IEEE double operation
+    in the same order (tested in ``tests/test_nav_speed_identity.py``)."""
+    rx, ry = rel[:, 0], rel[:, 1]
+    out = [0.0] * (int(num_groups) * bins)
+    scale = bins / (2.0 * np.pi)
+    inv = -1.0 / max_dist
+    top = bins - 1
+    yaw = float(agent_yaw)
+    for a, d, b in zip(np.arctan2(ry, rx).tolist(), np.hypot(rx, ry).tolist(), group_base):
+        pos = (a - yaw) * scale % bins
+        if pos != pos:  # NaN: numpy's maximum propagates it, the comparisons here would not
+            return None
+        k = int(pos)
+        if k > top:
+            k = top
+        r = d * inv + 1.0
+        if r < 0.0:
+            r = 0.0
+        j = b + k
+        if r > out[j]:
+            out[j] = r
+        if alias:
+            f = pos - k
+            v = f * r  # bin k + 1 (cyclic)
+            j = b + (k + 1 if k < top else 0)
+            if v > out[j]:
+                out[j] = v
+            v = (1.0 - f) * r  # bin k - 1 (cyclic)
+            j = b + (k - 1 if k else top)
+            if v > out[j]:
+                out[j] = v
+    return out
