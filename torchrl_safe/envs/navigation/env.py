@@ -418,6 +418,10 @@ class NavigationEnv(EnvBase):
             src["reward"] = torch.from_numpy(reward)
         if flags is None:
             flags = np.zeros((3, self.num_worlds, 1), dtype=bool)
+        return self._finish_td(src, flags, B)
+
+    def _finish_td(self, src: dict, flags: np.ndarray, B) -> TensorDict:
+        """``src`` plus the done / terminated / truncated flags ``[3, B, 1]`` as the output tensordict."""
         src["done"] = torch.from_numpy(flags[0])
         src["terminated"] = torch.from_numpy(flags[1])
         src["truncated"] = torch.from_numpy(flags[2])
@@ -900,13 +904,7 @@ class NavigationEnv(EnvBase):
                                          B, self._out_device)
         src.update(zip(self._aux_keys, pieces[1:-1]))
         src["reward"] = pieces[-1]
-        src["done"] = torch.from_numpy(flags[0])
-        src["terminated"] = torch.from_numpy(flags[1])
-        src["truncated"] = torch.from_numpy(flags[2])
-        td = _plain_td(src, B, self._out_device)
-        if self._move_out:
-            td = td.to(self.device)
-        return td
+        return self._finish_td(src, flags, B)
 
     def _new_goal(self, i, qpos_i, agent_xy, terminated):
         cfg = self.config
