@@ -206,14 +206,10 @@ def run_one(a, method: str, seed: int, guide: dict) -> None:
         print(f"{slug} seed {seed}: finished earlier ({path}), not rerun", flush=True)
         return
     run = a.out / a.name / "runs" / slug / f"seed{seed}"
-    guide_dir = Path(guide["run_dir"]) / "guide"
-    if guide["refused"]:
-        if method != "sac_lag":
-            print(f"{slug} seed {seed}: skipped, the seed's guide was refused", flush=True)
-            return
-        guide_ref = guide_dir / "last_policy.pt"  # scratch SAC-Lag does not use it (guide_check=false)
-    else:
-        guide_ref = guide_dir
+    if guide["refused"] and method != "sac_lag":  # scratch SAC-Lag does not use it (guide_check=false)
+        print(f"{slug} seed {seed}: skipped, the seed's guide was refused", flush=True)
+        return
+    guide_ref = guide_file_of(a, guide)
     s = a.settings
     extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
     args = [*common_args(a, seed), "stage=student", f"guide={guide_ref}", *extra,
