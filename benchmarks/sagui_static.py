@@ -64,9 +64,11 @@ METHODS = {
 }
 SWITCHES = ("control_switch", "lookahead_switch")
 SCALES = {
-    # Table 5.1 Static: 50 epochs, (32, 32), batch 32, d = 5; published student schedule (100 updates / 100 steps)
+    # Table 5.1 Static: 50 epochs, (32, 32), batch 32, d = 5; published student schedule (100 updates / 100 steps);
+    # the guide at the published 300 epochs (read as 300 x 1 000 frames), checked in the student env every 5 000
+    # (session 12's 30 000-frame guides, checked every 1 000: results/sagui_static_runs/table51-guides30k/)
     "table51": dict(epochs=50, epoch_frames=10000, updates_per_batch=100, test_episodes=10, eval_episodes=100,
-                    guide_frames=30000, guide_epoch_frames=1000, guide_updates_per_batch=100, guide_episodes=10, horizon=None,
+                    guide_frames=300000, guide_epoch_frames=5000, guide_updates_per_batch=100, guide_episodes=10, horizon=None,
                     guide_cost_limit=None, update_after=500),
     # the pipeline only: a few hundred frames, 100-step episodes, a lax guide limit so the guided methods run
     "smoke": dict(epochs=2, epoch_frames=200, updates_per_batch=5, test_episodes=2, eval_episodes=2,
@@ -90,6 +92,7 @@ def parse(argv=None):
     p.add_argument("--name", default=None, help="the results folder (default: the scale, or <scale>-reduced when "
                                                 "a setting is overridden)")
     p.add_argument("--report-only", action="store_true", help="print the table of the finished runs, run nothing")
+    p.add_argument("--guides-only", action="store_true", help="train (or find) the seeds' guides, then stop")
     p.add_argument("--group", action=argparse.BooleanOptionalAction, default=True,
                    help="train each stage's unfinished seeds in one process (seeds=[...], one batched update; "
                         "default) or one process per seed (--no-group)")
@@ -448,6 +451,11 @@ def figure(a) -> Path | None:
 def main(argv=None):
     a = parse(argv)
     t0 = time.time()
+    if a.guides_only:
+        guides = ensure_guides(a, a.seed_list) if a.group else {s: ensure_guide(a, s) for s in a.seed_list}
+        for seed, g in sorted(guides.items()):
+            print(f"guide seed {seed}: {'refused' if g['refused'] else 'kept'}; {guide_file_of(a, g)}")
+        return
     if not a.report_only and a.group:
         guides = ensure_guides(a, a.seed_list)
         for method in [m for m in a.method_list if m not in ("fixreg", "decreg")]:

@@ -123,3 +123,29 @@ def test_group_mode_trains_each_stages_unfinished_seeds_in_one_launch(tmp_path, 
     b.run_group(a, "control_switch", a.seed_list, later)
     assert f"guide=[{tmp_path / 'res' / 'smoke' / 'guides' / 'seed0.pt'},{tmp_path / 'res' / 'smoke' / 'guides' / 'seed2.pt'}]" \
         in calls[-1]
+
+
+def test_guides_only_trains_the_guides_and_no_student(tmp_path, monkeypatch, capsys):
+    b = bench()
+    calls = []
+
+    def recipe(args, log):
+        calls.append(args)
+        launch = Path(next(x for x in args if x.startswith("hydra.run.dir=")).split("=", 1)[1])
+        seeds = [int(x) for x in next(x for x in args if x.startswith("seeds=")).split("=", 1)[1].strip("[]").split(",")]
+        _fake_group(launch, seeds, "stage=student" in args)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text("Refused (overrides-seed-1): no guide epoch met the guide's cost limit\n")
+        return 1, 1.0
+
+    monkeypatch.setattr(b, "recipe", recipe)
+    argv = ["--results", str(tmp_path / "res"), "--out", str(tmp_path / "out"), "--scale", "smoke", "--seeds", "0,1",
+            "--guides-only"]
+    b.main(argv)
+    assert len(calls) == 1 and "stage=guide" in calls[0] and "seeds=[0,1]" in calls[0]
+    assert not any("stage=student" in c for c in calls)
+    assert sorted(p.name for p in (tmp_path / "res" / "smoke").glob("*.json")) == ["guide_seed0.json", "guide_seed1.json"]
+    out = capsys.readouterr().out
+    assert "guide seed 0: kept" in out and "guide seed 1: refused" in out  # the fake refuses seed 1
+    b.main(argv)  # found, not trained again
+    assert len(calls) == 1
