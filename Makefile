@@ -2,6 +2,8 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# test processes (pytest-xdist); each test uses one torch thread, so one worker per core
+TEST_WORKERS ?= 2
 
 .PHONY: run test install clean
 
@@ -20,7 +22,7 @@ run: $(STAMP)
 	$(PY) recipes/wcsac.py env=spy_unimodal algo=sac_lag critic=expected alpha=1.0 total_frames=10000 eval_episodes=1000
 
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests -n $(TEST_WORKERS)
 
 clean:
 	rm -rf $(VENV) outputs multirun
