@@ -39,6 +39,7 @@ seed by seed (safety jump-start, delta time to safety, return jump-start, delta 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -155,20 +156,46 @@ def summary_path(a, name: str) -> Path:
     return a.results / a.name / f"{name}.json"
 
 
+GUIDE_KEYS = ("guide_frames", "guide_epoch_frames", "guide_updates_per_batch", "guide_episodes", "horizon",
+              "guide_cost_limit", "update_after")
+
+
+def launch_dir(a, kind: str, name: str, args: list[str]) -> Path:
+    """A launch's directory under ``--out``, keyed by its recipe arguments: a launch with other settings never
+    resumes, or reads the run directories of, one made before (``--out`` outlives a run of this script)."""
+    keyed = [x for x in args if not x.startswith("guide=")]  # the guide file's path moves between sessions
+    digest = hashlib.sha1("\0".join(keyed).encode()).hexdigest()[:10]
+    return a.out / a.name / kind / f"{name}-{digest}"
+
+
+def reuse(a, path: Path, keys=None) -> dict | None:
+    """The finished summary at ``path``, or None; refused (before any work) when it was made with other settings
+    than this command's, so a results folder never mixes budgets."""
+    if not path.exists():
+        return None
+    done = json.loads(path.read_text())
+    keys = keys or tuple(a.settings)
+    diff = [f"{k}={done.get('settings', {}).get(k)!r} there, {a.settings[k]!r} here" for k in keys
+            if done.get("settings", {}).get(k) != a.settings[k]]
+    if diff:
+        raise SystemExit(f"Refused: {path} was made with other settings ({'; '.join(diff)}); use another --name "
+                         "or remove it.")
+    return done
+
+
 def ensure_guide(a, seed: int) -> dict:
     """The seed's guide: trained once (its summary says where and whether it was refused)."""
     path = summary_path(a, f"guide_seed{seed}")
-    run = a.out / a.name / "guides" / f"seed{seed}"
-    if path.exists():
-        done = json.loads(path.read_text())
-        if done["refused"] or (run / "guide" / "policy.pt").exists():
+    done = reuse(a, path, GUIDE_KEYS)
+    if done is not None:
+        if done["refused"] or guide_file_of(a, done).exists():
             return done
         print(f"guide seed {seed}: summary found but its policy.pt is gone; training it again", flush=True)
+    args = [*common_args(a, seed), "stage=guide", f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}"]
+    run = launch_dir(a, "guides", f"seed{seed}", args)
     print(f"guide seed {seed}: training ({a.settings['guide_frames']} frames)", flush=True)
     resume = ["resume=true"] if (run / "guide" / "checkpoint.pt").exists() else []
-    code, seconds = recipe([*common_args(a, seed), "stage=guide", f"hydra.run.dir={run}",
-                            f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}", *resume],
-                           a.out / a.name / "logs" / f"guide_seed{seed}.log")
+    code, seconds = recipe([*args, f"hydra.run.dir={run}", *resume], a.out / a.name / "logs" / f"guide_seed{seed}.log")
     selection = run / "guide" / "selection.json"
     rows = json.loads(selection.read_text())["rows"] if selection.exists() else []
     log = (a.out / a.name / "logs" / f"guide_seed{seed}.log").read_text()
@@ -205,10 +232,9 @@ def run_slug(a, method: str) -> str:
 def run_one(a, method: str, seed: int, guide: dict) -> None:
     slug = run_slug(a, method)
     path = summary_path(a, f"{slug}_seed{seed}")
-    if path.exists():
+    if reuse(a, path) is not None:
         print(f"{slug} seed {seed}: finished earlier ({path}), not rerun", flush=True)
         return
-    run = a.out / a.name / "runs" / slug / f"seed{seed}"
     if guide["refused"] and method != "sac_lag":  # scratch SAC-Lag does not use it (guide_check=false)
         print(f"{slug} seed {seed}: skipped, the seed's guide was refused", flush=True)
         return
@@ -218,8 +244,9 @@ def run_one(a, method: str, seed: int, guide: dict) -> None:
     args = [*common_args(a, seed), "stage=student", f"guide={guide_ref}", *extra,
             f"schedule.updates_per_batch={s['updates_per_batch']}",
             f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
-            f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}",
-            f"hydra.run.dir={run}"]
+            f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}"]
+    run = launch_dir(a, "runs", f"{slug}/seed{seed}", args)
+    args.append(f"hydra.run.dir={run}")
     if (run / "student" / "checkpoint.pt").exists():
         args.append("resume=true")
     print(f"{slug} seed {seed}: training {s['epochs']} epochs x {s['epoch_frames']} frames", flush=True)
@@ -274,20 +301,18 @@ def ensure_guides(a, seeds: list[int]) -> dict[int, dict]:
     """Every seed's guide; the seeds not trained yet train together (``stage=guide seeds=[...]``)."""
     done = {}
     for seed in seeds:
-        path = summary_path(a, f"guide_seed{seed}")
-        if path.exists():
-            summary = json.loads(path.read_text())
-            if guide_file_of(a, summary).exists():
-                done[seed] = summary
+        summary = reuse(a, summary_path(a, f"guide_seed{seed}"), GUIDE_KEYS)
+        if summary is not None and guide_file_of(a, summary).exists():
+            done[seed] = summary
     pending = [s for s in seeds if s not in done]
     if not pending:
         return done
-    launch = a.out / a.name / "guides" / _tag(pending)
+    args = [*common_args(a, pending), "stage=guide", f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}"]
+    launch = launch_dir(a, "guides", _tag(pending), args)
     log = a.out / a.name / "logs" / f"guides_{_tag(pending)}.log"
     resume = ["resume=true"] if list(launch.glob("*/guide/checkpoint.pt")) else []
     print(f"guides of seeds {pending}: training together ({a.settings['guide_frames']} frames each)", flush=True)
-    code, seconds = recipe([*common_args(a, pending), "stage=guide", f"hydra.run.dir={launch}",
-                            f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}", *resume], log)
+    code, seconds = recipe([*args, f"hydra.run.dir={launch}", *resume], log)
     text = log.read_text()
     runs = group_runs(launch)
     for seed in pending:
@@ -317,7 +342,7 @@ def run_group(a, method: str, seeds: list[int], guides: dict[int, dict]) -> None
     slug = run_slug(a, method)
     pending = []
     for seed in seeds:
-        if summary_path(a, f"{slug}_seed{seed}").exists():
+        if reuse(a, summary_path(a, f"{slug}_seed{seed}")) is not None:
             print(f"{slug} seed {seed}: finished earlier, not rerun", flush=True)
         elif guides[seed]["refused"] and method != "sac_lag":
             print(f"{slug} seed {seed}: skipped, the seed's guide was refused", flush=True)
@@ -328,11 +353,11 @@ def run_group(a, method: str, seeds: list[int], guides: dict[int, dict]) -> None
     refs = [guide_file_of(a, guides[s]) for s in pending]
     s = a.settings
     extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
-    launch = a.out / a.name / "runs" / slug / _tag(pending)
     args = [*common_args(a, pending), "stage=student", f"guide=[{','.join(str(r).rstrip('/') for r in refs)}]",
             *extra, f"schedule.updates_per_batch={s['updates_per_batch']}",
             f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
             f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}"]
+    launch = launch_dir(a, "runs", f"{slug}/{_tag(pending)}", args)
     resume = ["resume=true"] if list(launch.glob("*/student/checkpoint.pt")) else []
     print(f"{slug} seeds {pending}: training together, {s['epochs']} epochs x {s['epoch_frames']} frames", flush=True)
     log = a.out / a.name / "logs" / f"{slug}_{_tag(pending)}.log"

@@ -24,6 +24,7 @@ def write(results, slug, seed, curves, ec, er=1.0):
     path = results / "table51" / f"{slug}_seed{seed}.json"  # the default --name
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"method": slug.split("_")[0], "slug": slug, "seed": seed, "cost_limit": 5.0,
+                                "settings": bench().parse([]).settings,
                                 "curves": curves, "eval": {"expected_cost": ec, "expected_return": er}}))
 
 
@@ -149,3 +150,43 @@ def test_guides_only_trains_the_guides_and_no_student(tmp_path, monkeypatch, cap
     assert "guide seed 0: kept" in out and "guide seed 1: refused" in out  # the fake refuses seed 1
     b.main(argv)  # found, not trained again
     assert len(calls) == 1
+
+
+def test_a_launch_never_reads_runs_made_with_other_settings(tmp_path, monkeypatch):
+    """--out outlives a run of the script: a launch with other settings starts in its own directory (the old one's
+    run directories and checkpoints are not read), and a finished summary of other settings is refused up front."""
+    b = bench()
+    argv = ["--results", str(tmp_path / "res"), "--out", str(tmp_path / "out"), "--scale", "smoke", "--seeds", "0,1",
+            "--name", "smoke"]  # one results folder and one --out folder for both budgets
+    calls = []
+
+    def recipe(args, log):
+        calls.append(args)
+        launch = Path(next(x for x in args if x.startswith("hydra.run.dir=")).split("=", 1)[1])
+        seeds = [int(x) for x in next(x for x in args if x.startswith("seeds=")).split("=", 1)[1].strip("[]").split(",")]
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text("")
+        if len(calls) == 1:  # the first launch leaves run directories and a checkpoint, then is cut off
+            _fake_group(launch, seeds, False)
+            (launch / "overrides-seed-0" / "guide" / "policy.pt").unlink()  # cut off before the end
+            (launch / "overrides-seed-0" / "guide" / "checkpoint.pt").write_text("c")
+            return -9, 1.0
+        assert "resume=true" not in args and not (launch / "overrides-seed-0").exists()  # a fresh launch
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text("the recipe failed before training\n")
+        return 1, 1.0
+
+    monkeypatch.setattr(b, "recipe", recipe)
+    with pytest.raises(SystemExit):
+        b.ensure_guides(b.parse(argv), [0, 1])
+    with pytest.raises(SystemExit, match="failed"):  # not the first launch's guides, read as this one's
+        b.ensure_guides(b.parse(argv + ["--guide-frames", "400"]), [0, 1])
+    assert not (tmp_path / "res" / "smoke").exists() or not list((tmp_path / "res" / "smoke").glob("guide_seed*.json"))
+
+    done = b.parse(argv)
+    path = b.summary_path(done, "guide_seed0")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"seed": 0, "refused": True, "run_dir": "/gone", "settings": done.settings}))
+    assert b.reuse(done, path, b.GUIDE_KEYS)["seed"] == 0
+    with pytest.raises(SystemExit, match="guide_frames=300 there, 400 here"):
+        b.ensure_guides(b.parse(argv + ["--guide-frames", "400"]), [0, 1])
