@@ -9,8 +9,10 @@ Scale ``table51`` (default): Table 5.1's Static settings, networks (32, 32), bat
 1e6, gamma 0.99, tau 0.005, lr 1e-3, IS clip [0.1, 2.0], P_D° = 0.75), ``--test-episodes`` (10) stochastic test
 episodes of pi° and of pi_b after every epoch. The text does not give an epoch's length; ``--epoch-frames``
 (default 10 000, the recipe's) sets it. Each seed first trains its guide (``recipes/sagui.py stage=guide``:
-Algorithm 3 on ``sagui_static_guide``, each epoch checked in the student env, the safest epoch within the
-guide's limit kept, a guide that never meets it refused), then one student per method on ``sagui_static``:
+Algorithm 3 on ``sagui_static_guide`` for 300 000 frames, the published 300 epochs read as 300 x 1 000 frames --
+the recipe's own default is 30 000; checked in the student env every 5 000 frames, the safest check within the
+guide's limit kept and certified, a guide that never meets it refused), then one student per method on
+``sagui_static``:
 
 * ``sac_lag``: SAC-Lag from scratch (``sampling=student_only reg=none``, the guide unused);
 * ``control_switch``: the text's Algorithm 6 (``sampling=control_switch``, reg=sagui: w = omega of eq 5.6);
