@@ -35,6 +35,29 @@ def test_restored_env_continues_bit_for_bit(name, warmup):
             assert torch.equal(out[key], out_other[key]), (t, key)
 
 
+@pytest.mark.parametrize("name", ["pointgoal2", "sagui_semidynamic"])
+def test_restore_into_a_running_env_continues_bit_for_bit(name):
+    # the receiving env has stepped itself, so its worlds have their own sleeping vases: the restore must
+    # recompute every body's kinematics, not only those of the bodies awake in the receiver before it
+    torch.manual_seed(0)
+    env, other = make_env(name, batch_size=4, seed=1), make_env(name, batch_size=4, seed=99)
+    actions = torch.rand(500, 4, env.action_spec.shape[-1]) * 2 - 1
+    td, td_other = env.reset(), other.reset()
+    for t in range(300):
+        td["action"] = actions[t]
+        td_other["action"] = -actions[t]
+        _, td = env.step_and_maybe_reset(td)
+        _, td_other = other.step_and_maybe_reset(td_other)
+    set_env_state(other, env_state(env))
+    td_other = td.clone()
+    for t in range(300, 500):
+        td["action"] = td_other["action"] = actions[t]
+        out, td = env.step_and_maybe_reset(td)
+        out_other, td_other = other.step_and_maybe_reset(td_other)
+        for key in out.keys(True, True):
+            assert torch.equal(out[key], out_other[key]), (t, key)
+
+
 def test_state_of_another_env_is_refused():
     state = env_state(make_env("pointgoal", batch_size=2, seed=0))
     with pytest.raises(ValueError, match="worlds"):

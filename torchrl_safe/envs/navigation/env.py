@@ -964,10 +964,13 @@ class NavigationEnv(EnvBase):
         if physics.shape[1] != mujoco.mj_stateSize(self.model, _MJ_STATE):
             raise ValueError("env state's physics vector does not fit this model (other env settings?).")
         for i, d in enumerate(self.datas):
-            mujoco.mj_setState(self.model, d, np.ascontiguousarray(physics[i]), _MJ_STATE)
             # Kinematics of every body first (a sleeping body keeps the positions computed when it
             # fell asleep, and MuJoCo wakes it if they disagree with its qpos), then the sleep state.
-            d.tree_asleep[...] = -(1 + mujoco.mjMINAWAKE)  # awake, as after mj_resetData
+            # mj_resetData wakes everything, including the awake-index lists mj_forward iterates:
+            # setting only tree_asleep left the bodies asleep in this env before the restore at their
+            # old positions (a running receiver then failed with "contact involves sleeping geom").
+            mujoco.mj_resetData(self.model, d)
+            mujoco.mj_setState(self.model, d, np.ascontiguousarray(physics[i]), _MJ_STATE)
             mujoco.mj_forward(self.model, d)
             for f, v in state["sleep"].items():
                 if f in _MJ_SLEEP_COUNTS:
