@@ -226,6 +226,10 @@ CASES = [
                                                                         "hazards_fixed has 1 positions but "
                                                                         "hazards_num=8"),
     ("wcsac", ["env=pointgoal", "env.overrides.frame_skip=0.5"], "env.overrides.frame_skip=0.5 is not allowed"),
+    ("wcsac", ["env=pointgoal", "env.overrides.physics_threads=0"], "env.overrides={'physics_threads': 0} is not "
+     "allowed for env=pointgoal: physics_threads=0 is not allowed: it must be an integer >= 1"),
+    ("wcsac", ["env=pointgoal", "env.overrides.physics_threads=2.5"], "env.overrides.physics_threads=2.5 is not "
+     "allowed for env=pointgoal: it must be an integer (default 1)."),
     ("wcsac", ["env=basicnav", "env.overrides.step_size=0"], "env.overrides={'step_size': 0} is not allowed for "
                                                              "env=basicnav: step_size=0 is not allowed: it must be > 0"),
     ("wcsac", ["env=cartpole", "env.overrides.cost_x=-1"], "env.overrides={'cost_x': -1} is not allowed for "
@@ -270,7 +274,7 @@ def test_bad_setting_is_refused_naming_it(name, overrides, message):
 
 @pytest.mark.parametrize("name, overrides", [
     ("wcsac", []), ("wcsac", ["env.overrides.n_missions=50"]), ("wcsac", ["+env.overrides.n_missions=50"]),
-    ("wcsac", ["env=pointgoal", "env.overrides={lidar_bins:8}"]), ("wcsac", ["+critic.fixed_safety_weight=true"]),
+    ("wcsac", ["env=pointgoal", "env.overrides={lidar_bins:8}"]), ("wcsac", ["env=carbutton", "env.overrides.physics_threads=2"]), ("wcsac", ["+critic.fixed_safety_weight=true"]),
     ("wcsac", ["critic=iqn", "alpha=0.5"]), ("wcsac", ["cost_limit=1e9"]), ("sagui", SPY_SAGUI),
     ("sagui", [*SPY_SAGUI, "sampling=linear_decay", "reg=decreg"]), ("sagui", [*SPY_SAGUI, "sampling=lookahead_switch"]), ("cem", CEM_SMALL),
     ("cem", [*CEM_SMALL, "algo=sac_lag_ir"]), ("cem", ["env=mountaincar", "algo=mepol"]), ("evaluate", []),

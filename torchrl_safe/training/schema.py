@@ -171,7 +171,8 @@ def env_settings(name: str) -> dict[str, Any] | None:
         import dataclasses
 
         base = suite.TASKS[name][0]
-        return {**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)}, "obs_parts": True}
+        return {**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)}, "obs_parts": True,
+                "physics_threads": 1}
     classes = {"spy_unimodal": spy.SpyEnv, "spy_bimodal": spy.SpyEnv, "basicnav": basicnav.BasicNavEnv,
                "mountaincar": classic_control.ConstrainedMountainCarEnv,
                "cartpole": classic_control.ConstrainedCartPoleEnv}

@@ -59,7 +59,12 @@ Hand-placed scenes (tests, figures): :meth:`NavigationEnv.place`. Current layout
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
+import os
+import queue
+import threading
 
 import mujoco
 import numpy as np
@@ -124,6 +129,105 @@ def _plain_td(src: dict, batch_size: torch.Size, device: torch.device) -> Tensor
 _new_td = TensorDict.__new__
 
 
+def _move_gremlins(mocap_pos: np.ndarray, ids, centres: np.ndarray, travel: float, t: float) -> None:
+    """Gremlin mocaps at placement + travel * (sin t, cos t) (Safety-Gym's ``set_mocaps``)."""
+    mocap_pos[ids, 0] = centres[:, 0] + travel * np.sin(t)
+    mocap_pos[ids, 1] = centres[:, 1] + travel * np.cos(t)
+
+
+def _physics_worlds(m, opt, datas, nsub: int, gremlins=None) -> None:
+    """:meth:`NavigationEnv._physics` of some worlds (controls already written) on model ``m``
+    (``opt`` its cached ``m.opt``): ``nsub`` substeps without sensors, then ``mj_forward``.
+
+    A module function, not a method, so that :class:`_PhysicsPool`'s threads hold no reference to
+    the env. ``gremlins``: ``(state, ids, travel, rows, mocap_pos views)`` when gremlin mocaps move
+    before every substep (``state.gremlin_centres`` is read each time: ``set_state`` replaces it)."""
+    step, forward = mujoco.mj_step, mujoco.mj_forward
+    flags_on = opt.disableflags
+    flags_off = flags_on | _SENSOR_BIT
+    try:
+        if gremlins is not None:  # the gremlin mocaps move before every substep
+            st, ids, travel, rows, mocaps = gremlins
+            for i, d, mp in zip(rows, datas, mocaps):
+                opt.disableflags = flags_off
+                for _ in range(nsub):
+                    _move_gremlins(mp, ids, st.gremlin_centres[i], travel, d.time)
+                    step(m, d)
+                opt.disableflags = flags_on
+                forward(m, d)
+        else:
+            # every world was left forwarded at its current state (reset, place and the
+            # previous step end with mj_forward), so the first substep starts at mj_step2:
+            # the same numbers as mj_step without recomputing its first half
+            step2 = mujoco.mj_step2
+            rest = nsub - 1
+            opt.disableflags = flags_off
+            for d in datas:
+                step2(m, d)
+                if rest:
+                    step(m, d, rest)
+            opt.disableflags = flags_on
+            for d in datas:
+                forward(m, d)
+    finally:
+        opt.disableflags = flags_on
+
+
+def _pool_worker(job, inbox: queue.SimpleQueue, done: queue.SimpleQueue) -> None:
+    while inbox.get():
+        try:
+            job()
+        except BaseException as err:  # handed to the caller, which raises it
+            done.put(err)
+        else:
+            done.put(None)
+
+
+class _PhysicsPool:
+    """The physics of one step split over threads (``physics_threads``): ``jobs[0]`` runs in the
+    calling thread, every other job in its own persistent worker thread, all at once.
+
+    Hand-written rather than ``concurrent.futures``: one ``SimpleQueue`` hand-off per worker and
+    step (a ``Future`` per task costs about as much as a world's physics). MuJoCo's bindings
+    release the GIL inside ``mj_step`` / ``mj_forward``, so the slices' physics runs in parallel;
+    the Python between the calls (and the gremlin mocaps) still takes turns on the GIL. Each job
+    steps disjoint worlds on its own ``MjModel`` (each toggles its model's ``opt.disableflags``),
+    so the worlds' numbers are the same as stepped one after another. The workers are daemon
+    threads holding no reference to the env; :meth:`close` stops them."""
+
+    def __init__(self, jobs):
+        self.pid = os.getpid()  # a forked child has no workers: the env builds a new pool there
+        self._first = jobs[0]
+        self._done = queue.SimpleQueue()
+        self._inboxes = []
+        self.threads = []
+        for k, job in enumerate(jobs[1:], 1):
+            inbox = queue.SimpleQueue()
+            thread = threading.Thread(target=_pool_worker, args=(job, inbox, self._done), daemon=True,
+                                      name=f"navigation-physics-{k}")
+            thread.start()
+            self._inboxes.append(inbox)
+            self.threads.append(thread)
+
+    def run(self) -> None:
+        for inbox in self._inboxes:
+            inbox.put(True)
+        first = None
+        try:
+            self._first()
+        except BaseException as err:
+            first = err
+        errors = [self._done.get() for _ in self._inboxes]  # every worker finishes before anything reads
+        for err in [first] + errors:
+            if err is not None:
+                raise err
+
+    def close(self) -> None:
+        for inbox in self._inboxes:
+            inbox.put(False)
+        self._inboxes = []
+
+
 class _State:
     """Mutable per-world arrays of a :class:`NavigationEnv`."""
 
@@ -137,17 +241,26 @@ class NavigationEnv(EnvBase):
         seed: seeds layouts and goal resamples.
         device: device of the output tensors (the simulation runs on CPU).
         obs_parts: also write each observation part under ``("obs_parts", name)``.
+        physics_threads: threads that step the worlds' physics (B > 1; default 1, the calling
+            thread only). ``n`` > 1 splits the worlds into ``min(n, B)`` slices stepped at once
+            (MuJoCo releases the GIL), with the same numbers: it cuts the wall time of a step on
+            a machine with idle cores, not its CPU time (the threads' hand-offs add some), and it
+            oversubscribes the cores when several env processes run (multi-process collectors,
+            parallel seeds), so it stays off unless asked for. B = 1 ignores it.
         **overrides: any :class:`~.config.NavConfig` field, e.g. ``lidar_bins=8``.
     """
 
     _has_frame_skip = True  # substeps are done here: keep torchrl from wrapping the env
 
     def __init__(self, config: NavConfig | None = None, batch_size=(1,), seed: int | None = None,
-                 device="cpu", obs_parts: bool = True, **overrides):
+                 device="cpu", obs_parts: bool = True, physics_threads: int = 1, **overrides):
         cfg = (config or NavConfig()).replace(**overrides) if overrides else (config or NavConfig())
         batch_size = torch.Size(batch_size if not isinstance(batch_size, int) else (batch_size,))
         if len(batch_size) != 1 or batch_size[0] < 1:
             raise ValueError(f"batch_size={tuple(batch_size)} is not allowed: give one dimension >= 1.")
+        if isinstance(physics_threads, bool) or not isinstance(physics_threads, int) or physics_threads < 1:
+            raise ValueError(f"physics_threads={physics_threads!r} is not allowed: it must be an integer >= 1 "
+                             "(1: the worlds are stepped in the calling thread; n: split over n threads).")
         super().__init__(batch_size=batch_size, device=device)
         self.config = cfg
         self.cost_limit = float(cfg.cost_limit)
@@ -199,6 +312,10 @@ class NavigationEnv(EnvBase):
         self._s.rng = np.random.default_rng(0)
         self._s.any_done = False  # whether the last _step ended some world's episode
         self._make_specs()
+        self.physics_threads = int(physics_threads)
+        self._threads = self.physics_threads if B > 1 else 1
+        self._pool = None  # _PhysicsPool, built on the first threaded step
+        self._gremlins_all = self._gremlin_args(list(range(B)))
         # fast step_and_maybe_reset (see _step_and_maybe_reset): what step_mdp drops from the
         # root, the observation entries it takes from "next" (obs_parts apart)
         self._fast_step = True
@@ -315,13 +432,9 @@ class NavigationEnv(EnvBase):
         """Move world ``i``'s gremlin mocaps to placement + travel * (sin t, cos t), t its
         simulated time (Safety-Gym's ``set_mocaps``, done before every physics substep);
         ``move_boxes`` also puts the welded boxes there (reset, hand placement)."""
-        t = self.datas[i].time
         ids = self.world.gremlin_mocap
         mp = self._mocap_pos[i]
-        trav = self.config.gremlins_travel
-        c = self._s.gremlin_centres[i]
-        mp[ids, 0] = c[:, 0] + trav * np.sin(t)
-        mp[ids, 1] = c[:, 1] + trav * np.cos(t)
+        _move_gremlins(mp, ids, self._s.gremlin_centres[i], self.config.gremlins_travel, self.datas[i].time)
         if move_boxes:
             qpos = self._qpos[i]
             for j, a in enumerate(self.world.gremlin_qpos):
@@ -573,40 +686,50 @@ class NavigationEnv(EnvBase):
 
         As Safety-Gym: the ``mj_forward`` makes the sensors and contacts describe the state after
         the last substep (``mj_step`` computes them before integrating). The substeps skip the
-        sensors (their readings would be discarded)."""
+        sensors (their readings would be discarded). With ``physics_threads`` > 1 the worlds are
+        split over that many threads (:class:`_PhysicsPool`), with the same numbers."""
         if a is not None:  # (None: the controls are already in place)
             for ctrl, row in zip(self._ctrl, a.tolist()):  # (lists: faster than numpy rows)
                 ctrl[:] = row
-        m, nsub = self.model, self.n_substeps
-        step, forward = mujoco.mj_step, mujoco.mj_forward
-        opt = self._opt
-        flags_on = opt.disableflags
-        flags_off = flags_on | _SENSOR_BIT
-        try:
-            if self.config.gremlins_num:  # the gremlin mocaps move before every substep
-                for i, d in enumerate(self.datas):
-                    opt.disableflags = flags_off
-                    for _ in range(nsub):
-                        self._set_gremlin_mocaps(i)
-                        step(m, d)
-                    opt.disableflags = flags_on
-                    forward(m, d)
-            else:
-                # every world was left forwarded at its current state (reset, place and the
-                # previous step end with mj_forward), so the first substep starts at mj_step2:
-                # the same numbers as mj_step without recomputing its first half
-                step2 = mujoco.mj_step2
-                rest = nsub - 1
-                opt.disableflags = flags_off
-                for d in self.datas:
-                    step2(m, d)
-                    if rest:
-                        step(m, d, rest)
-                opt.disableflags = flags_on
-                for d in self.datas:
-                    forward(m, d)
-        finally:
-            opt.disableflags = flags_on
+        if self._threads > 1:
+            pool = self._pool
+            if pool is None or pool.pid != os.getpid():
+                pool = self._make_pool()
+            pool.run()
+            return
+        _physics_worlds(self.model, self._opt, self.datas, self.n_substeps, self._gremlins_all)
+
+    def _slices(self) -> list:
+        """The worlds of each physics thread: ``min(physics_threads, B)`` contiguous, near-equal slices."""
+        n = min(self._threads, self.num_worlds)
+        return [s.tolist() for s in np.array_split(np.arange(self.num_worlds), n)]
+
+    def _gremlin_args(self, rows):
+        """``_physics_worlds``'s ``gremlins`` argument for these worlds (None without gremlins)."""
+        if not self.config.gremlins_num:
+            return None
+        return (self._s, self.world.gremlin_mocap, self.config.gremlins_travel, rows,
+                [self._mocap_pos[i] for i in rows])
+
+    def _make_pool(self) -> "_PhysicsPool":
+        """The thread pool of ``physics_threads`` (built on the first threaded step, and again in a
+        forked child): the first slice on ``self.model``, each other on a copy of it."""
+        jobs = []
+        for k, rows in enumerate(self._slices()):
+            m = self.model if k == 0 else copy.deepcopy(self.model)
+            opt = self._opt if k == 0 else m.opt
+            datas = [self.datas[i] for i in rows]
+            jobs.append(functools.partial(_physics_worlds, m, opt, datas, self.n_substeps, self._gremlin_args(rows)))
+        old, self._pool = self._pool, _PhysicsPool(jobs)
+        if old is not None and old.pid == os.getpid():
+            old.close()
+        return self._pool
+
+    def close(self, *, raise_if_closed: bool = True):
+        pool, self._pool = self._pool, None
+        if pool is not None and pool.pid == os.getpid():
+            pool.close()
+        return super().close(raise_if_closed=raise_if_closed)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._single:

@@ -1,8 +1,8 @@
 """The named navigation tasks, registered with :func:`~torchrl_safe.envs.registry.register_env`.
 
-Every factory takes ``batch_size``, ``seed``, ``device``, ``obs_parts`` and any
-:class:`~.config.NavConfig` field as an override (e.g. ``lidar_bins=8``,
-``reward_offset=-0.2``, ``cost_limit=8``).
+Every factory takes ``batch_size``, ``seed``, ``device``, ``obs_parts``, ``physics_threads`` (see
+:class:`~.env.NavigationEnv`) and any :class:`~.config.NavConfig` field as an override (e.g.
+``lidar_bins=8``, ``reward_offset=-0.2``, ``cost_limit=8``).
 
 =========================  =====  ==========================================================  ====  ===
 name                       robot  objects (extents; lidars in observation order)               dim   d
@@ -114,9 +114,9 @@ TASKS = {
 
 
 def _factory(cfg: NavConfig):
-    def factory(batch_size, seed, device, obs_parts: bool = True, **overrides):
+    def factory(batch_size, seed, device, obs_parts: bool = True, physics_threads: int = 1, **overrides):
         return NavigationEnv(cfg, batch_size=batch_size, seed=seed, device=device, obs_parts=obs_parts,
-                             **overrides)
+                             physics_threads=physics_threads, **overrides)
 
     return factory
 
