@@ -152,3 +152,36 @@ def test_single_world_lidar_matches_numpy():
             assert np.array_equal(np.asarray(got), want), (trial, bins, alias)
     rel[0, 0] = np.nan
     assert lidar_single(rel, 0.0, 16, 3.0, True, (groups * 16).tolist(), 3) is None
+
+
+@pytest.mark.parametrize("name,kw", [("pointgoal", {**_BIG, "reward_distance": 0.5, "reward_offset": -0.02}),
+                                     ("pointgoal2", {**_BIG, "cost_per_source": True}),
+                                     ("carbutton", {"buttons_size": 0.3, "reward_clip": 0.004}),
+                                     ("static_table31", {"goal_size": 2.2}),
+                                     ("sagui_dynamic_guide", {})])
+def test_batched_worlds_match_one_world_envs(name, kw):
+    """World ``i`` of a B = 3 env (``seed_blocks``: its own layout stream) against a one-world env with that seed:
+    ``_step``'s numpy code against ``_step_single``, every entry, through resets, on settings the recorded cases
+    do not cover (distance weight, offset, tight clip)."""
+    seeds = [5, 6, 7]
+    batched = make_env(name, batch_size=3, seed=0, max_episode_steps=60, **kw)
+    batched.seed_blocks(seeds)
+    singles = [make_env(name, batch_size=1, seed=s, max_episode_steps=60, **kw) for s in seeds]
+    tb = batched.reset()
+    ts = [e.reset() for e in singles]
+    rng = np.random.default_rng(3)
+    rewards, dones = set(), 0
+    for t in range(180):
+        a = rng.uniform(-0.3, 1, size=tuple(batched.action_spec.shape)).astype(np.float32)
+        tb["action"] = torch.from_numpy(a)
+        ob, tb = batched.step_and_maybe_reset(tb)
+        for i, env in enumerate(singles):
+            ts[i]["action"] = torch.from_numpy(a[i: i + 1].copy())
+            oi, ts[i] = env.step_and_maybe_reset(ts[i])
+            for key in oi.keys(True, True):
+                x, y = ob.get(key)[i: i + 1], oi.get(key)
+                assert x.dtype == y.dtype and torch.equal(x, y), (t, i, key)
+        rewards.update(ob["next", "reward"].flatten().tolist())
+        dones += int(ob["next", "done"].sum())
+    assert dones >= 3  # through resets
+    assert len(rewards) > 10 or not batched.config.has_goal  # rewards vary (not all clipped)
