@@ -19,7 +19,17 @@ For each env and batch size B, three numbers are measured in the same run:
   navigation env has its own specialised ``_step_and_maybe_reset`` (same result, see
   ``tests/test_nav_speed_identity.py``), so ``x floor`` compares it with stock torchrl;
 * ``pointgoal -obs_parts``: the same env without the ``("obs_parts", ...)`` entries;
-* ``reset``: milliseconds of a full ``env.reset()`` of all B worlds, and per world.
+* ``reset``: milliseconds of a full ``env.reset()`` of all B worlds, and per world;
+* ``raw wall/s`` and ``wall ratio``: the raw loop's best wall-time speed and env wall best / raw
+  wall best (the ratio that threads can change; on a loaded machine both are pessimistic);
+* with ``--physics-threads N``: extra rows ``<env> threads=N`` for each B > 1, the env built with
+  ``physics_threads=N`` (its physics split over N threads, :class:`~torchrl_safe.envs.navigation.env.NavigationEnv`).
+  Their CPU-time columns count every thread of the process (threads do not lower CPU time; the
+  hand-offs add some), so for them the ``wall ratio`` is the one that means something; it still
+  compares with the one-thread raw loop (the issue's reference), and ``thr-raw wall/s`` /
+  ``ratio`` give the raw loop split over the same N threads and env wall / that. Threaded rows
+  need N idle cores: pinned to fewer cores, or beside other busy processes, they measure
+  contention, not the env.
 
 Speeds are in CPU time of this process (``time.process_time``), less sensitive than wall time
 to other processes sharing the two cores (``wall best`` is given too); env, raw, raw+fwd and
@@ -30,12 +40,13 @@ physics speed kept.
 Targets (issue 15): at B = 1 within 1.3x of the ``floor``; at B = 16 at least 85 % of raw
 stepping (``ratio``); resets under 5 ms.
 
-    PYTHONPATH=. python benchmarks/env_speed.py [--envs pointgoal carbutton] [--reps 4]
+    PYTHONPATH=. python benchmarks/env_speed.py [--envs pointgoal carbutton] [--reps 4] [--physics-threads 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 
@@ -48,6 +59,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_safe.envs import make_env
 from torchrl_safe.envs.navigation import TASKS
+from torchrl_safe.envs.navigation.env import _PhysicsPool
 
 
 def _timed(fn, *args):
@@ -115,12 +127,38 @@ def floor_runner(B: int, obs_dim: int = 60, steps: int = 1000):
     return run
 
 
-def measure(name: str, B: int, reps: int, seed: int = 0, **overrides):
+def raw_threaded(m, datas, raw_bank, nsub: int, steps: int, threads: int):
+    """The raw loop with its ``mj_step`` calls split over ``threads`` threads (the env's slices and
+    pool; controls written by the calling thread), and a closer for the pool."""
+    slices = np.array_split(np.arange(len(datas)), min(threads, len(datas)))
+    step = mujoco.mj_step
+
+    def job(model, ds):
+        def run():
+            for d in ds:
+                step(model, d, nsub)
+        return run
+
+    pool = _PhysicsPool([job(m if k == 0 else copy.deepcopy(m), [datas[i] for i in rows])
+                         for k, rows in enumerate(slices)])
+
+    def run_raw_thr():
+        for k in range(steps):
+            a = raw_bank[k % 256]
+            for i, d in enumerate(datas):
+                d.ctrl[:] = a[i]
+            pool.run()
+
+    return run_raw_thr, pool.close
+
+
+def measure(name: str, B: int, reps: int, seed: int = 0, threads: int = 1, **overrides):
     """Best-of-``reps`` speeds (env and raw chunks alternate, so both see the same load).
 
     Each env chunk is one full episode (``max_episode_steps`` steps), so every chunk
-    includes exactly one reset of every world."""
-    env = make_env(name, batch_size=B, seed=seed, **overrides)
+    includes exactly one reset of every world. ``threads``: the env's ``physics_threads``, and
+    a raw loop split over as many threads is timed too."""
+    env = make_env(name, batch_size=B, seed=seed, **({"physics_threads": threads} if threads > 1 else {}), **overrides)
     steps = env.max_episode_steps
     gen = torch.Generator().manual_seed(seed)
     low, high = env.action_spec.space.low, env.action_spec.space.high
@@ -158,21 +196,29 @@ def measure(name: str, B: int, reps: int, seed: int = 0, **overrides):
                 mujoco.mj_forward(m, d)
 
     run_floor = floor_runner(B, steps=steps)
-    env_cpu, env_wall, raw_cpu, fwd_cpu, floor_cpu = [], [], [], [], []
+    run_thr, close_thr = raw_threaded(m, datas, raw_bank, nsub, steps, threads) if threads > 1 else (None, None)
+    env_cpu, env_wall, raw_cpu, raw_wall, thr_wall, fwd_cpu, floor_cpu = [], [], [], [], [], [], []
     for _ in range(reps):
         c, w = _timed(run_env)
         env_cpu.append(steps * B / c)
         env_wall.append(steps * B / w)
-        c, _ = _timed(run_raw)
+        c, w = _timed(run_raw)
         raw_cpu.append(steps * B / c)
+        raw_wall.append(steps * B / w)
+        if run_thr is not None:
+            _, w = _timed(run_thr)
+            thr_wall.append(steps * B / w)
         c, _ = _timed(run_raw_fwd)
         fwd_cpu.append(steps * B / c)
         c, _ = _timed(run_floor)
         floor_cpu.append(steps * B / c)
     n_reset = 20
     rc, _ = _timed(lambda: [env.reset() for _ in range(n_reset)])
+    if close_thr is not None:
+        close_thr()
+    env.close()
     return (max(env_cpu), float(np.median(env_cpu)), max(env_wall), max(raw_cpu), max(fwd_cpu),
-            max(floor_cpu), rc / n_reset * 1e3)
+            max(floor_cpu), rc / n_reset * 1e3, max(raw_wall), max(thr_wall) if thr_wall else None)
 
 
 def main():
@@ -180,26 +226,34 @@ def main():
     p.add_argument("--envs", nargs="*", default=list(TASKS))
     p.add_argument("--batch-sizes", nargs="*", type=int, default=[1, 16])
     p.add_argument("--reps", type=int, default=4, help="one-episode chunks measured per env and B (best is kept)")
+    p.add_argument("--physics-threads", nargs="*", type=int, default=[],
+                   help="also measure each env at every B > 1 with physics_threads=N (needs N idle cores)")
     args = p.parse_args()
     torch.set_num_threads(1)
     load0 = os.getloadavg()
     print(f"cores: {os.cpu_count()}  load average before: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
     header = (f"{'env':<24} {'B':>3} {'env/s best':>10} {'env/s med':>10} {'wall best':>10} "
               f"{'raw/s best':>10} {'ratio':>6} {'raw+fwd/s':>10} {'ratio':>6} {'floor/s':>8} {'x floor':>7} "
-              f"{'reset ms':>9} {'ms/world':>9}")
+              f"{'reset ms':>9} {'ms/world':>9} {'raw wall/s':>10} {'wall ratio':>10} {'thr-raw wall/s':>14} "
+              f"{'ratio':>6}")
     print(header)
     print("-" * len(header))
     rows = [(n, {}) for n in args.envs]
     if "pointgoal" in args.envs:  # what the named observation parts cost
         rows.insert(args.envs.index("pointgoal") + 1, ("pointgoal", {"obs_parts": False}))
+    rows += [(n, {"threads": t}) for n in args.envs for t in args.physics_threads]
     for name, overrides in rows:
-        label = name + (" -obs_parts" if overrides else "")
+        label = name + (" -obs_parts" if "obs_parts" in overrides else "") + (
+            f" threads={overrides['threads']}" if "threads" in overrides else "")
         for B in args.batch_sizes:
+            if "threads" in overrides and B == 1:
+                continue  # (one world ignores physics_threads)
             reps = args.reps
-            best, med, wall, raw, fwd, floor, reset_ms = measure(name, B, reps, **overrides)
+            best, med, wall, raw, fwd, floor, reset_ms, raw_w, thr_w = measure(name, B, reps, **overrides)
+            thr = f"{thr_w:>14.0f} {wall / thr_w:>6.2f}" if thr_w else f"{'-':>14} {'-':>6}"
             print(f"{label:<24} {B:>3} {best:>10.0f} {med:>10.0f} {wall:>10.0f} {raw:>10.0f} "
                   f"{best / raw:>6.2f} {fwd:>10.0f} {best / fwd:>6.2f} {floor:>8.0f} {floor / best:>7.2f} "
-                  f"{reset_ms:>9.2f} {reset_ms / B:>9.3f}", flush=True)
+                  f"{reset_ms:>9.2f} {reset_ms / B:>9.3f} {raw_w:>10.0f} {wall / raw_w:>10.2f} {thr}", flush=True)
     load1 = os.getloadavg()
     print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}"
           "  (above ~1 the 2 cores were shared: wall-time numbers are then pessimistic)")
