@@ -59,7 +59,6 @@ from torchrl.envs import EnvBase
 
 from torchrl_safe.envs import make_env
 from torchrl_safe.envs.navigation import TASKS
-from torchrl_safe.envs.navigation.env import _PhysicsPool
 
 
 def _timed(fn, *args):
@@ -130,6 +129,8 @@ def floor_runner(B: int, obs_dim: int = 60, steps: int = 1000):
 def raw_threaded(m, datas, raw_bank, nsub: int, steps: int, threads: int):
     """The raw loop with its ``mj_step`` calls split over ``threads`` threads (the env's slices and
     pool; controls written by the calling thread), and a closer for the pool."""
+    from torchrl_safe.envs.navigation.env import _PhysicsPool  # (here: the script also runs on older env code)
+
     slices = np.array_split(np.arange(len(datas)), min(threads, len(datas)))
     step = mujoco.mj_step
 
