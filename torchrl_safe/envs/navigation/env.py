@@ -18,6 +18,15 @@ tensordicts are built by ``_plain_td`` (a hand-written ``TensorDict._new_unsafe`
 are bit-identical to the code before this work, and ``_step_single``'s to ``_step``'s, on every
 task (``tests/test_nav_speed_identity.py``).
 
+Threads (``physics_threads=n``, B > 1; default 1): the worlds' physics is split into
+``min(n, B)`` slices stepped at once by persistent threads (:class:`_PhysicsPool`, hand-written:
+one queue hand-off per thread and step; MuJoCo's bindings release the GIL while they step), with
+the same numbers (``tests/test_nav_physics_threads.py``); everything after the physics stays in
+the calling thread. It lowers the wall time of a step where idle cores exist, never its CPU
+time, and it oversubscribes the cores under multi-process collectors or parallel seeds (each
+process would start its own threads), hence off by default. Measured: ``benchmarks/env_speed.py
+--physics-threads 2`` (``benchmarks/results/env_speed.md``).
+
 Output entries (``[B, ...]``; all in the specs):
 
 * ``observation`` (float32 ``[B, D]``): the robot sensors, then one lidar per observed group,
