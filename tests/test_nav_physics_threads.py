@@ -118,3 +118,27 @@ def test_one_world_ignores_physics_threads():
     env.reset()
     env.rand_step()
     assert env._pool is None and env._single
+
+
+def test_pool_run_after_an_interrupted_wait_waits_for_the_old_workers():
+    """A run interrupted while waiting for its workers (as by KeyboardInterrupt) leaves them running; the next run
+    waits for them before it starts its own, so no report of the old run is taken for the new one."""
+    import time
+
+    order = []
+    slow = threading.Event()
+
+    def worker_job():
+        slow.wait(5)
+        order.append("worker")
+
+    pool = _PhysicsPool([lambda: order.append("caller"), worker_job])
+    pool._inboxes[0].put(True)  # a worker job started by a run that was then interrupted
+    pool._pending = 1
+    threading.Timer(0.2, slow.set).start()
+    t0 = time.perf_counter()
+    pool.run()  # drains the old report, then runs caller + worker again
+    assert time.perf_counter() - t0 >= 0.15
+    # the old job's report first; then this run's two jobs (in either order: they run at once), both done
+    assert order[0] == "worker" and sorted(order[1:]) == ["caller", "worker"]
+    pool.close()

@@ -208,6 +208,7 @@ class _PhysicsPool:
         self.pid = os.getpid()  # a forked child has no workers: the env builds a new pool there
         self._first = jobs[0]
         self._done = queue.SimpleQueue()
+        self._pending = 0  # workers started and not yet reported back
         self._inboxes = []
         self.threads = []
         for k, job in enumerate(jobs[1:], 1):
@@ -219,14 +220,21 @@ class _PhysicsPool:
             self.threads.append(thread)
 
     def run(self) -> None:
+        while self._pending:  # a run interrupted while waiting (KeyboardInterrupt): its workers finish first
+            self._done.get()
+            self._pending -= 1
         for inbox in self._inboxes:
             inbox.put(True)
+        self._pending = len(self._inboxes)
         first = None
         try:
             self._first()
         except BaseException as err:
             first = err
-        errors = [self._done.get() for _ in self._inboxes]  # every worker finishes before anything reads
+        errors = []
+        while self._pending:  # every worker finishes before anything reads the worlds
+            errors.append(self._done.get())
+            self._pending -= 1
         for err in [first] + errors:
             if err is not None:
                 raise err
@@ -255,7 +263,9 @@ class NavigationEnv(EnvBase):
             (MuJoCo releases the GIL), with the same numbers: it cuts the wall time of a step on
             a machine with idle cores, not its CPU time (the threads' hand-offs add some), and it
             oversubscribes the cores when several env processes run (multi-process collectors,
-            parallel seeds), so it stays off unless asked for. B = 1 ignores it.
+            parallel seeds), so it stays off unless asked for. B = 1 ignores it. The threads step
+            on copies of ``self.model`` made at the first threaded step: later changes to the
+            model need ``physics_threads=1``.
         **overrides: any :class:`~.config.NavConfig` field, e.g. ``lidar_bins=8``.
     """
 
