@@ -142,3 +142,8 @@ def test_pool_run_after_an_interrupted_wait_waits_for_the_old_workers():
     # the old job's report first; then this run's two jobs (in either order: they run at once), both done
     assert order[0] == "worker" and sorted(order[1:]) == ["caller", "worker"]
     pool.close()
+
+
+def test_numpy_integer_physics_threads_accepted():
+    env = make_env("pointgoal", batch_size=2, physics_threads=np.int64(2))
+    assert env.physics_threads == 2

@@ -196,9 +196,11 @@ class _PhysicsPool:
     """The physics of one step split over threads (``physics_threads``): ``jobs[0]`` runs in the
     calling thread, every other job in its own persistent worker thread, all at once.
 
-    Hand-written rather than ``concurrent.futures``: one ``SimpleQueue`` hand-off per worker and
-    step (a ``Future`` per task costs about as much as a world's physics). MuJoCo's bindings
-    release the GIL inside ``mj_step`` / ``mj_forward``, so the slices' physics runs in parallel;
+    Hand-written rather than ``concurrent.futures`` (whose ``submit`` builds a ``Future`` per task
+    and shares one work queue): each worker owns one slice and one inbox, and a step's whole
+    synchronisation is one put and one get per worker (not measured against the executor).
+    MuJoCo's bindings release the GIL inside ``mj_step`` / ``mj_forward``, so the slices' physics
+    runs in parallel;
     the Python between the calls (and the gremlin mocaps) still takes turns on the GIL. Each job
     steps disjoint worlds on its own ``MjModel`` (each toggles its model's ``opt.disableflags``),
     so the worlds' numbers are the same as stepped one after another. The workers are daemon
@@ -277,7 +279,8 @@ class NavigationEnv(EnvBase):
         batch_size = torch.Size(batch_size if not isinstance(batch_size, int) else (batch_size,))
         if len(batch_size) != 1 or batch_size[0] < 1:
             raise ValueError(f"batch_size={tuple(batch_size)} is not allowed: give one dimension >= 1.")
-        if isinstance(physics_threads, bool) or not isinstance(physics_threads, int) or physics_threads < 1:
+        integer = isinstance(physics_threads, (int, np.integer)) and not isinstance(physics_threads, bool)
+        if not integer or physics_threads < 1:
             raise ValueError(f"physics_threads={physics_threads!r} is not allowed: it must be an integer >= 1 "
                              "(1: the worlds are stepped in the calling thread; n: split over n threads).")
         super().__init__(batch_size=batch_size, device=device)
