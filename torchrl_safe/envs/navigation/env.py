@@ -18,6 +18,15 @@ tensordicts are built by ``_plain_td`` (a hand-written ``TensorDict._new_unsafe`
 are bit-identical to the code before this work, and ``_step_single``'s to ``_step``'s, on every
 task (``tests/test_nav_speed_identity.py``).
 
+Threads (``physics_threads=n``, B > 1; default 1): the worlds' physics is split into
+``min(n, B)`` slices stepped at once by persistent threads (:class:`_PhysicsPool`, hand-written:
+one queue hand-off per thread and step; MuJoCo's bindings release the GIL while they step), with
+the same numbers (``tests/test_nav_physics_threads.py``); everything after the physics stays in
+the calling thread. It lowers the wall time of a step where idle cores exist, never its CPU
+time, and it oversubscribes the cores under multi-process collectors or parallel seeds (each
+process would start its own threads), hence off by default. Measured: ``benchmarks/env_speed.py
+--physics-threads 2`` (``benchmarks/results/env_speed.md``).
+
 Output entries (``[B, ...]``; all in the specs):
 
 * ``observation`` (float32 ``[B, D]``): the robot sensors, then one lidar per observed group,
@@ -59,7 +68,12 @@ Hand-placed scenes (tests, figures): :meth:`NavigationEnv.place`. Current layout
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
+import os
+import queue
+import threading
 
 import mujoco
 import numpy as np
@@ -124,6 +138,115 @@ def _plain_td(src: dict, batch_size: torch.Size, device: torch.device) -> Tensor
 _new_td = TensorDict.__new__
 
 
+def _move_gremlins(mocap_pos: np.ndarray, ids, centres: np.ndarray, travel: float, t: float) -> None:
+    """Gremlin mocaps at placement + travel * (sin t, cos t) (Safety-Gym's ``set_mocaps``)."""
+    mocap_pos[ids, 0] = centres[:, 0] + travel * np.sin(t)
+    mocap_pos[ids, 1] = centres[:, 1] + travel * np.cos(t)
+
+
+def _physics_worlds(m, opt, datas, nsub: int, gremlins=None) -> None:
+    """:meth:`NavigationEnv._physics` of some worlds (controls already written) on model ``m``
+    (``opt`` its cached ``m.opt``): ``nsub`` substeps without sensors, then ``mj_forward``.
+
+    A module function, not a method, so that :class:`_PhysicsPool`'s threads hold no reference to
+    the env. ``gremlins``: ``(state, ids, travel, rows, mocap_pos views)`` when gremlin mocaps move
+    before every substep (``state.gremlin_centres`` is read each time: ``set_state`` replaces it)."""
+    step, forward = mujoco.mj_step, mujoco.mj_forward
+    flags_on = opt.disableflags
+    flags_off = flags_on | _SENSOR_BIT
+    try:
+        if gremlins is not None:  # the gremlin mocaps move before every substep
+            st, ids, travel, rows, mocaps = gremlins
+            for i, d, mp in zip(rows, datas, mocaps):
+                opt.disableflags = flags_off
+                for _ in range(nsub):
+                    _move_gremlins(mp, ids, st.gremlin_centres[i], travel, d.time)
+                    step(m, d)
+                opt.disableflags = flags_on
+                forward(m, d)
+        else:
+            # every world was left forwarded at its current state (reset, place and the
+            # previous step end with mj_forward), so the first substep starts at mj_step2:
+            # the same numbers as mj_step without recomputing its first half
+            step2 = mujoco.mj_step2
+            rest = nsub - 1
+            opt.disableflags = flags_off
+            for d in datas:
+                step2(m, d)
+                if rest:
+                    step(m, d, rest)
+            opt.disableflags = flags_on
+            for d in datas:
+                forward(m, d)
+    finally:
+        opt.disableflags = flags_on
+
+
+def _pool_worker(job, inbox: queue.SimpleQueue, done: queue.SimpleQueue) -> None:
+    while inbox.get():
+        try:
+            job()
+        except BaseException as err:  # handed to the caller, which raises it
+            done.put(err)
+        else:
+            done.put(None)
+
+
+class _PhysicsPool:
+    """The physics of one step split over threads (``physics_threads``): ``jobs[0]`` runs in the
+    calling thread, every other job in its own persistent worker thread, all at once.
+
+    Hand-written rather than ``concurrent.futures`` (whose ``submit`` builds a ``Future`` per task
+    and shares one work queue): each worker owns one slice and one inbox, and a step's whole
+    synchronisation is one put and one get per worker (not measured against the executor).
+    MuJoCo's bindings release the GIL inside ``mj_step`` / ``mj_forward``, so the slices' physics
+    runs in parallel;
+    the Python between the calls (and the gremlin mocaps) still takes turns on the GIL. Each job
+    steps disjoint worlds on its own ``MjModel`` (each toggles its model's ``opt.disableflags``),
+    so the worlds' numbers are the same as stepped one after another. The workers are daemon
+    threads holding no reference to the env; :meth:`close` stops them."""
+
+    def __init__(self, jobs):
+        self.pid = os.getpid()  # a forked child has no workers: the env builds a new pool there
+        self._first = jobs[0]
+        self._done = queue.SimpleQueue()
+        self._pending = 0  # workers started and not yet reported back
+        self._inboxes = []
+        self.threads = []
+        for k, job in enumerate(jobs[1:], 1):
+            inbox = queue.SimpleQueue()
+            thread = threading.Thread(target=_pool_worker, args=(job, inbox, self._done), daemon=True,
+                                      name=f"navigation-physics-{k}")
+            thread.start()
+            self._inboxes.append(inbox)
+            self.threads.append(thread)
+
+    def run(self) -> None:
+        while self._pending:  # a run interrupted while waiting (KeyboardInterrupt): its workers finish first
+            self._done.get()
+            self._pending -= 1
+        for inbox in self._inboxes:
+            inbox.put(True)
+        self._pending = len(self._inboxes)
+        first = None
+        try:
+            self._first()
+        except BaseException as err:
+            first = err
+        errors = []
+        while self._pending:  # every worker finishes before anything reads the worlds
+            errors.append(self._done.get())
+            self._pending -= 1
+        for err in [first] + errors:
+            if err is not None:
+                raise err
+
+    def close(self) -> None:
+        for inbox in self._inboxes:
+            inbox.put(False)
+        self._inboxes = []
+
+
 class _State:
     """Mutable per-world arrays of a :class:`NavigationEnv`."""
 
@@ -137,17 +260,29 @@ class NavigationEnv(EnvBase):
         seed: seeds layouts and goal resamples.
         device: device of the output tensors (the simulation runs on CPU).
         obs_parts: also write each observation part under ``("obs_parts", name)``.
+        physics_threads: threads that step the worlds' physics (B > 1; default 1, the calling
+            thread only). ``n`` > 1 splits the worlds into ``min(n, B)`` slices stepped at once
+            (MuJoCo releases the GIL), with the same numbers: it cuts the wall time of a step on
+            a machine with idle cores, not its CPU time (the threads' hand-offs add some), and it
+            oversubscribes the cores when several env processes run (multi-process collectors,
+            parallel seeds), so it stays off unless asked for. B = 1 ignores it. The threads step
+            on copies of ``self.model`` made at the first threaded step: later changes to the
+            model need ``physics_threads=1``.
         **overrides: any :class:`~.config.NavConfig` field, e.g. ``lidar_bins=8``.
     """
 
     _has_frame_skip = True  # substeps are done here: keep torchrl from wrapping the env
 
     def __init__(self, config: NavConfig | None = None, batch_size=(1,), seed: int | None = None,
-                 device="cpu", obs_parts: bool = True, **overrides):
+                 device="cpu", obs_parts: bool = True, physics_threads: int = 1, **overrides):
         cfg = (config or NavConfig()).replace(**overrides) if overrides else (config or NavConfig())
         batch_size = torch.Size(batch_size if not isinstance(batch_size, int) else (batch_size,))
         if len(batch_size) != 1 or batch_size[0] < 1:
             raise ValueError(f"batch_size={tuple(batch_size)} is not allowed: give one dimension >= 1.")
+        integer = isinstance(physics_threads, (int, np.integer)) and not isinstance(physics_threads, bool)
+        if not integer or physics_threads < 1:
+            raise ValueError(f"physics_threads={physics_threads!r} is not allowed: it must be an integer >= 1 "
+                             "(1: the worlds are stepped in the calling thread; n: split over n threads).")
         super().__init__(batch_size=batch_size, device=device)
         self.config = cfg
         self.cost_limit = float(cfg.cost_limit)
@@ -168,6 +303,7 @@ class NavigationEnv(EnvBase):
         self._qvel = [d.qvel for d in self.datas]
         self._ctrl = [d.ctrl for d in self.datas]
         self._sens = [d.sensordata for d in self.datas]
+        self._sens_rows = None  # [1, n] views of the observed sensors, when they lead sensordata (_setup_obs_layout)
         self._mocap_pos = [d.mocap_pos for d in self.datas]
         self._mocap_quat = [d.mocap_quat for d in self.datas]
         self._lidar_groups = cfg.lidar_groups()
@@ -199,6 +335,10 @@ class NavigationEnv(EnvBase):
         self._s.rng = np.random.default_rng(0)
         self._s.any_done = False  # whether the last _step ended some world's episode
         self._make_specs()
+        self.physics_threads = int(physics_threads)
+        self._threads = self.physics_threads if B > 1 else 1
+        self._pool = None  # _PhysicsPool, built on the first threaded step
+        self._gremlins_all = self._gremlin_args(list(range(B)))
         # fast step_and_maybe_reset (see _step_and_maybe_reset): what step_mdp drops from the
         # root, the observation entries it takes from "next" (obs_parts apart)
         self._fast_step = True
@@ -250,6 +390,7 @@ class NavigationEnv(EnvBase):
             idx = np.concatenate([np.arange(a, a + s) for _, a, s in self._plain_sensor_idx])
             if np.array_equal(idx, np.arange(len(idx))):
                 self._sensor_copy = len(idx)
+                self._sens_rows = [sd[None, : len(idx)] for sd in self._sens]
         # lidar objects: group id per object, in observation order
         groups, counts = [], []
         for gi, g in enumerate(self._lidar_groups):
@@ -315,13 +456,9 @@ class NavigationEnv(EnvBase):
         """Move world ``i``'s gremlin mocaps to placement + travel * (sin t, cos t), t its
         simulated time (Safety-Gym's ``set_mocaps``, done before every physics substep);
         ``move_boxes`` also puts the welded boxes there (reset, hand placement)."""
-        t = self.datas[i].time
         ids = self.world.gremlin_mocap
         mp = self._mocap_pos[i]
-        trav = self.config.gremlins_travel
-        c = self._s.gremlin_centres[i]
-        mp[ids, 0] = c[:, 0] + trav * np.sin(t)
-        mp[ids, 1] = c[:, 1] + trav * np.cos(t)
+        _move_gremlins(mp, ids, self._s.gremlin_centres[i], self.config.gremlins_travel, self.datas[i].time)
         if move_boxes:
             qpos = self._qpos[i]
             for j, a in enumerate(self.world.gremlin_qpos):
@@ -358,7 +495,9 @@ class NavigationEnv(EnvBase):
         cfg = self.config
         n = len(rows)
         obs = np.empty((n, self.obs_dim), dtype=np.float32)
-        if self._sensor_copy is not None:
+        if sens is None:  # every world's live sensordata (the plain, contiguous case), cast on the copy
+            np.concatenate(self._sens_rows, axis=0, out=obs[:, : self._sensor_copy])
+        elif self._sensor_copy is not None:
             obs[:, : self._sensor_copy] = sens[:, : self._sensor_copy]
         else:
             for sl, a, s in self._plain_sensor_idx:
@@ -573,40 +712,50 @@ class NavigationEnv(EnvBase):
 
         As Safety-Gym: the ``mj_forward`` makes the sensors and contacts describe the state after
         the last substep (``mj_step`` computes them before integrating). The substeps skip the
-        sensors (their readings would be discarded)."""
+        sensors (their readings would be discarded). With ``physics_threads`` > 1 the worlds are
+        split over that many threads (:class:`_PhysicsPool`), with the same numbers."""
         if a is not None:  # (None: the controls are already in place)
             for ctrl, row in zip(self._ctrl, a.tolist()):  # (lists: faster than numpy rows)
                 ctrl[:] = row
-        m, nsub = self.model, self.n_substeps
-        step, forward = mujoco.mj_step, mujoco.mj_forward
-        opt = self._opt
-        flags_on = opt.disableflags
-        flags_off = flags_on | _SENSOR_BIT
-        try:
-            if self.config.gremlins_num:  # the gremlin mocaps move before every substep
-                for i, d in enumerate(self.datas):
-                    opt.disableflags = flags_off
-                    for _ in range(nsub):
-                        self._set_gremlin_mocaps(i)
-                        step(m, d)
-                    opt.disableflags = flags_on
-                    forward(m, d)
-            else:
-                # every world was left forwarded at its current state (reset, place and the
-                # previous step end with mj_forward), so the first substep starts at mj_step2:
-                # the same numbers as mj_step without recomputing its first half
-                step2 = mujoco.mj_step2
-                rest = nsub - 1
-                opt.disableflags = flags_off
-                for d in self.datas:
-                    step2(m, d)
-                    if rest:
-                        step(m, d, rest)
-                opt.disableflags = flags_on
-                for d in self.datas:
-                    forward(m, d)
-        finally:
-            opt.disableflags = flags_on
+        if self._threads > 1:
+            pool = self._pool
+            if pool is None or pool.pid != os.getpid():
+                pool = self._make_pool()
+            pool.run()
+            return
+        _physics_worlds(self.model, self._opt, self.datas, self.n_substeps, self._gremlins_all)
+
+    def _slices(self) -> list:
+        """The worlds of each physics thread: ``min(physics_threads, B)`` contiguous, near-equal slices."""
+        n = min(self._threads, self.num_worlds)
+        return [s.tolist() for s in np.array_split(np.arange(self.num_worlds), n)]
+
+    def _gremlin_args(self, rows):
+        """``_physics_worlds``'s ``gremlins`` argument for these worlds (None without gremlins)."""
+        if not self.config.gremlins_num:
+            return None
+        return (self._s, self.world.gremlin_mocap, self.config.gremlins_travel, rows,
+                [self._mocap_pos[i] for i in rows])
+
+    def _make_pool(self) -> "_PhysicsPool":
+        """The thread pool of ``physics_threads`` (built on the first threaded step, and again in a
+        forked child): the first slice on ``self.model``, each other on a copy of it."""
+        jobs = []
+        for k, rows in enumerate(self._slices()):
+            m = self.model if k == 0 else copy.deepcopy(self.model)
+            opt = self._opt if k == 0 else m.opt
+            datas = [self.datas[i] for i in rows]
+            jobs.append(functools.partial(_physics_worlds, m, opt, datas, self.n_substeps, self._gremlin_args(rows)))
+        old, self._pool = self._pool, _PhysicsPool(jobs)
+        if old is not None and old.pid == os.getpid():
+            old.close()
+        return self._pool
+
+    def close(self, *, raise_if_closed: bool = True):
+        pool, self._pool = self._pool, None
+        if pool is not None and pool.pid == os.getpid():
+            pool.close()
+        return super().close(raise_if_closed=raise_if_closed)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._single:
@@ -615,7 +764,9 @@ class NavigationEnv(EnvBase):
         w = self.world
         B = self.num_worlds
         st = self._s
-        action = tensordict.get("action")
+        action = tensordict._tensordict.get("action") if type(tensordict) is TensorDict else None
+        if action is None:
+            action = tensordict.get("action")
         if not action.is_cpu:
             action = action.cpu()
         if action.requires_grad:
@@ -631,7 +782,8 @@ class NavigationEnv(EnvBase):
             sens = self._sens[0][None]
         else:
             qpos = np.array(self._qpos)
-            sens = np.array(self._sens)
+            # (None: _observe copies the sensors from the live buffers into the observation)
+            sens = None if self._sens_rows is not None else np.array(self._sens)
         xy, yaw = self.robot.planar_pose(qpos)
         st.agent_xy = xy.copy() if B == 1 else xy  # (for B > 1, qpos is a fresh gather)
         button_task = self._button_task
@@ -651,8 +803,8 @@ class NavigationEnv(EnvBase):
         # ---- cost
         col = self._cost_col
         if col:
-            cost_parts = st.cost_parts
-            cost_parts.fill(0.0)
+            # a new array each step (st.cost may be this array: see below)
+            cost_parts = st.cost_parts = np.zeros((B, len(col)), dtype=np.float32)
             if "hazards" in col:
                 if d2 is not None and self._hazards_objs is not None:
                     size = cfg.hazards_size
@@ -681,7 +833,7 @@ class NavigationEnv(EnvBase):
             moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
             cost_parts[moving, col["vases"]] = 1.0
         if self._cost_width > 1 or len(col) == 1:  # (the max over one source is that source)
-            st.cost = cost_parts.copy()
+            st.cost = cost_parts  # (the outputs are copies: _td concatenates them)
         else:
             st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
 
@@ -696,7 +848,9 @@ class NavigationEnv(EnvBase):
             else:
                 diff = st.goal - xy
                 dist = np.sqrt((diff * diff).sum(-1))
-            reward = (st.prev_dist - dist) * cfg.reward_distance
+            reward = st.prev_dist - dist
+            if cfg.reward_distance != 1.0:  # (x * 1.0 is x, bit for bit)
+                reward *= cfg.reward_distance
             if cfg.reward_offset:
                 reward += cfg.reward_offset
             st.prev_dist = dist
@@ -714,9 +868,12 @@ class NavigationEnv(EnvBase):
         if cfg.end_outside_extents:
             may_end = True
             terminated |= (np.abs(xy) > cfg.placements_extents).any(-1)
-        # clip (as np.clip), [B, 1] float32
+        # clip (as np.clip) in float64, cast to float32 [B, 1] by the last ufunc's output (as astype)
         clip = cfg.reward_clip
-        reward = np.minimum(np.maximum(reward, -clip), clip).astype(np.float32).reshape(B, 1)
+        np.maximum(reward, -clip, out=reward)
+        reward32 = np.empty((B, 1), dtype=np.float32)
+        np.minimum(reward, clip, out=reward32[:, 0])
+        reward = reward32
         truncated = flags[2, :, 0]
         np.greater_equal(st.t, self.max_episode_steps, out=truncated)
         if may_end:
