@@ -24,15 +24,13 @@ def _same(a, b):
 
 # pointgoal: goals and hazards; pointgoal2: vase contacts and costs; carbutton: gremlin mocaps moved every
 # substep (the threads' own path), buttons, contacts; B = 3 with 8 threads: one world per thread.
-# pointgoal2 skips the restore: set_state into a running pointgoal2 env with B = 4 raises MuJoCo's "mj_nc: contact 0
-# involves sleeping geom" without threads too (found here, not fixed by this change).
-@pytest.mark.parametrize("name,B,threads,kw,restore", [
-    ("pointgoal", 5, 2, {"hazards_size": 0.5, "goal_size": 0.7}, True),
-    ("pointgoal2", 4, 3, {"hazards_size": 0.4, "vases_size": 0.15}, False),
-    ("carbutton", 5, 3, {"buttons_size": 0.3, "gremlins_size": 0.2, "hazards_size": 0.5}, True),
-    ("pointgoal", 3, 8, {"hazards_size": 0.5}, True),
+@pytest.mark.parametrize("name,B,threads,kw", [
+    ("pointgoal", 5, 2, {"hazards_size": 0.5, "goal_size": 0.7}),
+    ("pointgoal2", 4, 3, {"hazards_size": 0.4, "vases_size": 0.15}),
+    ("carbutton", 5, 3, {"buttons_size": 0.3, "gremlins_size": 0.2, "hazards_size": 0.5}),
+    ("pointgoal", 3, 8, {"hazards_size": 0.5}),
 ])
-def test_threaded_physics_is_bit_identical(name, B, threads, kw, restore):
+def test_threaded_physics_is_bit_identical(name, B, threads, kw):
     plain = make_env(name, batch_size=B, seed=4, max_episode_steps=70, **kw)
     fast = make_env(name, batch_size=B, seed=4, max_episode_steps=70, physics_threads=threads, **kw)
     assert fast.physics_threads == threads and plain.physics_threads == 1
@@ -45,7 +43,7 @@ def test_threaded_physics_is_bit_identical(name, B, threads, kw, restore):
         tp["action"], tf["action"] = a, a.clone()
         if t == 40:
             snapshot = plain.get_state()
-        if t == 150 and restore:  # back to step 40 (set_state replaces the state arrays the threads read)
+        if t == 150:  # back to step 40 (set_state replaces the state arrays the threads read)
             plain.set_state(snapshot)
             fast.set_state(snapshot)
         if t == 200:  # hand placement of world 1 (the second slice)
