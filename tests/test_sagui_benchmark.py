@@ -81,22 +81,34 @@ def _fake_group(launch: Path, seeds, student: bool):
                 (run / "guide" / "policy.pt").write_text("x")
 
 
+REFUSED_1 = "Refused (overrides-seed-1): no guide epoch met the guide's cost limit\n"
+
+
+def _launch_of(args):
+    """The launch directory and seeds of a faked ``recipes/sagui.py seeds=[...]`` call."""
+    launch = Path(next(x for x in args if x.startswith("hydra.run.dir=")).split("=", 1)[1])
+    seeds = [int(x) for x in next(x for x in args if x.startswith("seeds=")).split("=", 1)[1].strip("[]").split(",")]
+    return launch, seeds
+
+
+def _fake_recipe(calls):
+    """A ``recipe`` that records its call and leaves what a launch leaves (seed 1's guide refused)."""
+    def recipe(args, log):
+        calls.append(args)
+        launch, seeds = _launch_of(args)
+        _fake_group(launch, seeds, "stage=student" in args)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(REFUSED_1)
+        return (1 if "stage=guide" in args else 0), 1.0
+    return recipe
+
+
 def test_group_mode_trains_each_stages_unfinished_seeds_in_one_launch(tmp_path, monkeypatch):
     b = bench()
     a = b.parse(["--results", str(tmp_path / "res"), "--out", str(tmp_path / "out"), "--scale", "smoke",
                  "--methods", "lookahead_switch,sac_lag", "--seeds", "0,1,2"])
     calls = []
-
-    def recipe(args, log):
-        calls.append(args)
-        launch = Path(next(x for x in args if x.startswith("hydra.run.dir=")).split("=", 1)[1])
-        seeds = [int(x) for x in next(x for x in args if x.startswith("seeds=")).split("=", 1)[1].strip("[]").split(",")]
-        _fake_group(launch, seeds, "stage=student" in args)
-        log.parent.mkdir(parents=True, exist_ok=True)
-        log.write_text(f"Refused (overrides-seed-1): no guide epoch met the guide's cost limit\n")
-        return (1 if "stage=guide" in args else 0), 1.0
-
-    monkeypatch.setattr(b, "recipe", recipe)
+    monkeypatch.setattr(b, "recipe", _fake_recipe(calls))
     guides = b.ensure_guides(a, a.seed_list)
     assert [guides[s]["refused"] for s in (0, 1, 2)] == [False, True, False]
     assert "seeds=[0,1,2]" in calls[0] and "stage=guide" in calls[0]
@@ -129,17 +141,7 @@ def test_group_mode_trains_each_stages_unfinished_seeds_in_one_launch(tmp_path, 
 def test_guides_only_trains_the_guides_and_no_student(tmp_path, monkeypatch, capsys):
     b = bench()
     calls = []
-
-    def recipe(args, log):
-        calls.append(args)
-        launch = Path(next(x for x in args if x.startswith("hydra.run.dir=")).split("=", 1)[1])
-        seeds = [int(x) for x in next(x for x in args if x.startswith("seeds=")).split("=", 1)[1].strip("[]").split(",")]
-        _fake_group(launch, seeds, "stage=student" in args)
-        log.parent.mkdir(parents=True, exist_ok=True)
-        log.write_text("Refused (overrides-seed-1): no guide epoch met the guide's cost limit\n")
-        return 1, 1.0
-
-    monkeypatch.setattr(b, "recipe", recipe)
+    monkeypatch.setattr(b, "recipe", _fake_recipe(calls))
     argv = ["--results", str(tmp_path / "res"), "--out", str(tmp_path / "out"), "--scale", "smoke", "--seeds", "0,1",
             "--guides-only"]
     b.main(argv)
@@ -162,8 +164,7 @@ def test_a_launch_never_reads_runs_made_with_other_settings(tmp_path, monkeypatc
 
     def recipe(args, log):
         calls.append(args)
-        launch = Path(next(x for x in args if x.startswith("hydra.run.dir=")).split("=", 1)[1])
-        seeds = [int(x) for x in next(x for x in args if x.startswith("seeds=")).split("=", 1)[1].strip("[]").split(",")]
+        launch, seeds = _launch_of(args)
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text("")
         if len(calls) == 1:  # the first launch leaves run directories and a checkpoint, then is cut off
@@ -172,7 +173,6 @@ def test_a_launch_never_reads_runs_made_with_other_settings(tmp_path, monkeypatc
             (launch / "overrides-seed-0" / "guide" / "checkpoint.pt").write_text("c")
             return -9, 1.0
         assert "resume=true" not in args and not (launch / "overrides-seed-0").exists()  # a fresh launch
-        log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text("the recipe failed before training\n")
         return 1, 1.0
 
