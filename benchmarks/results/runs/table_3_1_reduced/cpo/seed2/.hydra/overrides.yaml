@@ -1,0 +1,10 @@
+- env=static_table31
+- algo=cpo
+- cost_limit=15.0
+- seed=2
+- eval_episodes=100
+- threads=1
+- logger.backend=csv
+- epochs=20
+- steps_per_epoch=15000
+- env.num_envs=1
