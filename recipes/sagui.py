@@ -133,6 +133,7 @@ def validate_sagui_config(cfg, accelerator: bool = False) -> None:
         require_number(cfg, "sampling.student_fraction", low=0.0, high=1.0)
     if cfg.sampling.mode == "lookahead_switch":
         require_number(cfg, "sampling.threshold", allow_none=True)
+        require_number(cfg, "sampling.threshold_fraction", low=0.0, low_open=True)
         require_choice(cfg, "sampling.return_control", RETURN_CONTROL)
         require_number(cfg, "sampling.safe_steps", low=1, integer=True)
     if cfg.reg.name in ("fixreg", "decreg"):
@@ -471,6 +472,17 @@ def certify(run: dict, kept: list[dict]) -> dict:
 
 
 # -- student (Algorithm 4) -----------------------------------------------------------------------
+def lookahead_threshold(cfg, d_bar) -> tuple[float | None, str]:
+    """The look-ahead switch's threshold on Q^c_guide(Xi(s), a_student) and where it came from: ``sampling.threshold``
+    when set, else ``sampling.threshold_fraction`` x the guide's d̄ (None when the guide records no d̄)."""
+    if cfg.sampling.threshold is not None:
+        return float(cfg.sampling.threshold), ""
+    if d_bar is None:
+        return None, ""
+    fraction = float(cfg.sampling.threshold_fraction)
+    return fraction * float(d_bar), f" ({fraction:g} x the guide's d̄ = {float(d_bar):.4f})"
+
+
 def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     """Algorithm 4 for one run: build (checking the guide first), train, evaluate pi° (:func:`finish_student`)."""
     run = build_student(cfg, guide_path, run_dir)
@@ -509,14 +521,14 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
             raise SystemExit(f"Refused: sampling=lookahead_switch needs the guide's cost critic, and "
                              f"guide={guide_file(guide_path)} carries none (train the guide with stage=guide).")
         guide_critic, info = loaded
-        threshold = cfg.sampling.threshold if cfg.sampling.threshold is not None else info.get("d_bar")
+        threshold, source = lookahead_threshold(cfg, info.get("d_bar"))
         if threshold is None:
             raise SystemExit(f"Refused: guide={guide_file(guide_path)} records no d̄ for its cost critic; "
                              "set sampling.threshold.")
-        lookahead = {"guide_cost_critic": guide_critic, "threshold": float(threshold),
+        lookahead = {"guide_cost_critic": guide_critic, "threshold": threshold,
                      "return_control": cfg.sampling.return_control, "safe_steps": int(cfg.sampling.safe_steps)}
-        print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {float(threshold):.4f}"
-              f"{'' if cfg.sampling.threshold is not None else ' (the guide d̄)'}; control returns "
+        print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {threshold:.4f}"
+              f"{source}; control returns "
               f"{cfg.sampling.return_control}" + (f" (k={cfg.sampling.safe_steps})"
                                                   if cfg.sampling.return_control == "after_k" else ""))
 

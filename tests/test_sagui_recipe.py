@@ -40,6 +40,7 @@ def config(*overrides):
         (["sampling=lookahead_switch", "sampling.return_control=later"], "sampling.return_control='later'"),
         (["sampling=lookahead_switch", "sampling.safe_steps=0"], "sampling.safe_steps=0"),
         (["sampling=lookahead_switch", "sampling.threshold=high"], "sampling.threshold='high'"),
+        (["sampling=lookahead_switch", "sampling.threshold_fraction=0"], "sampling.threshold_fraction=0"),
     ],
 )
 def test_bad_settings_fail_before_any_work(overrides, message):
@@ -177,6 +178,15 @@ def test_lookahead_switch_student_uses_the_guides_cost_critic(tmp_path):
     rows = json.loads((tmp_path / "student_never" / "curves.json").read_text())["rows"]
     assert [r["guide_share"] for r in rows] == [0.0, 0.0]  # no proposal is above 1e9: updates go on anyway
     assert rows[-1]["updates"] > 0
+
+
+def test_lookahead_threshold_is_a_fraction_of_the_guides_d_bar_unless_set():
+    recipe = load_recipe()
+    cfg = config("sampling=lookahead_switch", "sampling.threshold_fraction=0.25")
+    threshold, source = recipe.lookahead_threshold(cfg, 0.5)
+    assert threshold == 0.125 and "0.25 x the guide's d̄" in source
+    assert recipe.lookahead_threshold(config("sampling=lookahead_switch", "sampling.threshold=0.3"), 0.5)[0] == 0.3
+    assert recipe.lookahead_threshold(cfg, None)[0] is None  # no d̄ recorded: the caller refuses the guide
 
 
 def test_lookahead_switch_refuses_a_guide_without_cost_critic_before_checking_it(tmp_path):

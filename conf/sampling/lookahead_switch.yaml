@@ -9,6 +9,10 @@ sampling:
   ratio_in_square: false     # true: the published ((target - Q) * rho)^2 critic errors (default: rho * error^2)
   student_fraction: 0.75     # P_D° (section 5.4.1)
   require_both: false        # as control_switch: sample what the buffers hold until both hold a batch
-  threshold: null            # the guide acts when Q^c_guide(Xi(s), a_student) > threshold; null = the guide's d̄
+  threshold: null            # the guide acts when Q^c_guide(Xi(s), a_student) > threshold; null: threshold_fraction x d̄
+  # 0.2: with Table 5.1's certified 300 000-frame guides and untrained students on sagui_static (60 pi_b episodes
+  # per rule, benchmarks/sagui_switch_probe.py) 1.0 x d̄ let 4/60 episodes exceed d (mean cost 5.98), 0.4 x 1/60
+  # (1.77), 0.2 x and 0.1 x 0/60 (0.00); a lower threshold hands more steps to the guide
+  threshold_fraction: 0.2
   return_control: after_k    # never (guide until the episode ends) | after_k | immediately
   safe_steps: 10             # after_k: control returns after this many consecutive proposals judged safe
