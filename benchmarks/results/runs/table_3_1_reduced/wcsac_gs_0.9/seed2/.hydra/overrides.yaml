@@ -1,0 +1,10 @@
+- env=static_table31
+- algo=sac_lag
+- critic=gaussian
+- alpha=0.9
+- cost_limit=15.0
+- seed=2
+- eval_episodes=100
+- threads=1
+- logger.backend=csv
+- total_frames=40000
