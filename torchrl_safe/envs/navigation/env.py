@@ -303,7 +303,6 @@ class NavigationEnv(EnvBase):
         self._qvel = [d.qvel for d in self.datas]
         self._ctrl = [d.ctrl for d in self.datas]
         self._sens = [d.sensordata for d in self.datas]
-        self._sens_rows = None  # [1, n] views of the observed sensors, when they lead sensordata (_setup_obs_layout)
         self._mocap_pos = [d.mocap_pos for d in self.datas]
         self._mocap_quat = [d.mocap_quat for d in self.datas]
         self._lidar_groups = cfg.lidar_groups()
@@ -390,7 +389,6 @@ class NavigationEnv(EnvBase):
             idx = np.concatenate([np.arange(a, a + s) for _, a, s in self._plain_sensor_idx])
             if np.array_equal(idx, np.arange(len(idx))):
                 self._sensor_copy = len(idx)
-                self._sens_rows = [sd[None, : len(idx)] for sd in self._sens]
         # lidar objects: group id per object, in observation order
         groups, counts = [], []
         for gi, g in enumerate(self._lidar_groups):
@@ -495,9 +493,7 @@ class NavigationEnv(EnvBase):
         cfg = self.config
         n = len(rows)
         obs = np.empty((n, self.obs_dim), dtype=np.float32)
-        if sens is None:  # every world's live sensordata (the plain, contiguous case), cast on the copy
-            np.concatenate(self._sens_rows, axis=0, out=obs[:, : self._sensor_copy])
-        elif self._sensor_copy is not None:
+        if self._sensor_copy is not None:
             obs[:, : self._sensor_copy] = sens[:, : self._sensor_copy]
         else:
             for sl, a, s in self._plain_sensor_idx:
@@ -764,9 +760,7 @@ class NavigationEnv(EnvBase):
         w = self.world
         B = self.num_worlds
         st = self._s
-        action = tensordict._tensordict.get("action") if type(tensordict) is TensorDict else None
-        if action is None:
-            action = tensordict.get("action")
+        action = tensordict.get("action")
         if not action.is_cpu:
             action = action.cpu()
         if action.requires_grad:
@@ -782,8 +776,7 @@ class NavigationEnv(EnvBase):
             sens = self._sens[0][None]
         else:
             qpos = np.array(self._qpos)
-            # (None: _observe copies the sensors from the live buffers into the observation)
-            sens = None if self._sens_rows is not None else np.array(self._sens)
+            sens = np.array(self._sens)
         xy, yaw = self.robot.planar_pose(qpos)
         st.agent_xy = xy.copy() if B == 1 else xy  # (for B > 1, qpos is a fresh gather)
         button_task = self._button_task
@@ -803,8 +796,8 @@ class NavigationEnv(EnvBase):
         # ---- cost
         col = self._cost_col
         if col:
-            # a new array each step (st.cost may be this array: see below)
-            cost_parts = st.cost_parts = np.zeros((B, len(col)), dtype=np.float32)
+            cost_parts = st.cost_parts
+            cost_parts.fill(0.0)
             if "hazards" in col:
                 if d2 is not None and self._hazards_objs is not None:
                     size = cfg.hazards_size
@@ -833,7 +826,7 @@ class NavigationEnv(EnvBase):
             moving = (speed2 > cfg.vases_velocity_threshold ** 2).any(-1)
             cost_parts[moving, col["vases"]] = 1.0
         if self._cost_width > 1 or len(col) == 1:  # (the max over one source is that source)
-            st.cost = cost_parts  # (the outputs are copies: _td concatenates them)
+            st.cost = cost_parts.copy()
         else:
             st.cost = cost_parts.max(axis=1, keepdims=True) if col else np.zeros((B, 1), dtype=np.float32)
 
@@ -848,9 +841,7 @@ class NavigationEnv(EnvBase):
             else:
                 diff = st.goal - xy
                 dist = np.sqrt((diff * diff).sum(-1))
-            reward = st.prev_dist - dist
-            if cfg.reward_distance != 1.0:  # (x * 1.0 is x, bit for bit)
-                reward *= cfg.reward_distance
+            reward = (st.prev_dist - dist) * cfg.reward_distance
             if cfg.reward_offset:
                 reward += cfg.reward_offset
             st.prev_dist = dist
@@ -868,12 +859,9 @@ class NavigationEnv(EnvBase):
         if cfg.end_outside_extents:
             may_end = True
             terminated |= (np.abs(xy) > cfg.placements_extents).any(-1)
-        # clip (as np.clip) in float64, cast to float32 [B, 1] by the last ufunc's output (as astype)
+        # clip (as np.clip), [B, 1] float32
         clip = cfg.reward_clip
-        np.maximum(reward, -clip, out=reward)
-        reward32 = np.empty((B, 1), dtype=np.float32)
-        np.minimum(reward, clip, out=reward32[:, 0])
-        reward = reward32
+        reward = np.minimum(np.maximum(reward, -clip), clip).astype(np.float32).reshape(B, 1)
         truncated = flags[2, :, 0]
         np.greater_equal(st.t, self.max_episode_steps, out=truncated)
         if may_end:
