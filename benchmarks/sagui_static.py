@@ -143,6 +143,21 @@ def common_args(a, seed) -> list[str]:
     return args
 
 
+def guide_args(a, seed) -> list[str]:
+    """The recipe arguments of a guide launch (``seed``: an int or a group's list), without its run directory."""
+    return [*common_args(a, seed), "stage=guide", f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}"]
+
+
+def student_args(a, method: str, seed, guide: str) -> list[str]:
+    """The recipe arguments of a student launch (``guide``: the ``guide=`` value), without its run directory."""
+    s = a.settings
+    extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
+    return [*common_args(a, seed), "stage=student", f"guide={guide}", *extra,
+            f"schedule.updates_per_batch={s['updates_per_batch']}",
+            f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
+            f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}"]
+
+
 def recipe(args: list[str], log: Path) -> tuple[int, float]:
     log.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -193,7 +208,7 @@ def ensure_guide(a, seed: int) -> dict:
         if done["refused"] or guide_file_of(a, done).exists():
             return done
         print(f"guide seed {seed}: summary found but its policy.pt is gone; training it again", flush=True)
-    args = [*common_args(a, seed), "stage=guide", f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}"]
+    args = guide_args(a, seed)
     run = launch_dir(a, "guides", f"seed{seed}", args)
     print(f"guide seed {seed}: training ({a.settings['guide_frames']} frames)", flush=True)
     resume = ["resume=true"] if (run / "guide" / "checkpoint.pt").exists() else []
@@ -240,13 +255,8 @@ def run_one(a, method: str, seed: int, guide: dict) -> None:
     if guide["refused"] and method != "sac_lag":  # scratch SAC-Lag does not use it (guide_check=false)
         print(f"{slug} seed {seed}: skipped, the seed's guide was refused", flush=True)
         return
-    guide_ref = guide_file_of(a, guide)
     s = a.settings
-    extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
-    args = [*common_args(a, seed), "stage=student", f"guide={guide_ref}", *extra,
-            f"schedule.updates_per_batch={s['updates_per_batch']}",
-            f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
-            f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}"]
+    args = student_args(a, method, seed, str(guide_file_of(a, guide)))
     run = launch_dir(a, "runs", f"{slug}/seed{seed}", args)
     args.append(f"hydra.run.dir={run}")
     if (run / "student" / "checkpoint.pt").exists():
@@ -309,7 +319,7 @@ def ensure_guides(a, seeds: list[int]) -> dict[int, dict]:
     pending = [s for s in seeds if s not in done]
     if not pending:
         return done
-    args = [*common_args(a, pending), "stage=guide", f"schedule.updates_per_batch={a.settings['guide_updates_per_batch']}"]
+    args = guide_args(a, pending)
     launch = launch_dir(a, "guides", _tag(pending), args)
     log = a.out / a.name / "logs" / f"guides_{_tag(pending)}.log"
     resume = ["resume=true"] if list(launch.glob("*/guide/checkpoint.pt")) else []
@@ -354,11 +364,7 @@ def run_group(a, method: str, seeds: list[int], guides: dict[int, dict]) -> None
         return
     refs = [guide_file_of(a, guides[s]) for s in pending]
     s = a.settings
-    extra = METHODS[method][1] + ([f"sampling={best_switch(a)}"] if method in ("fixreg", "decreg") else [])
-    args = [*common_args(a, pending), "stage=student", f"guide=[{','.join(str(r).rstrip('/') for r in refs)}]",
-            *extra, f"schedule.updates_per_batch={s['updates_per_batch']}",
-            f"total_frames={s['epochs'] * s['epoch_frames']}", f"epoch_frames={s['epoch_frames']}",
-            f"test_episodes={s['test_episodes']}", f"eval_episodes={s['eval_episodes']}"]
+    args = student_args(a, method, pending, f"[{','.join(str(r).rstrip('/') for r in refs)}]")
     launch = launch_dir(a, "runs", f"{slug}/{_tag(pending)}", args)
     resume = ["resume=true"] if list(launch.glob("*/student/checkpoint.pt")) else []
     print(f"{slug} seeds {pending}: training together, {s['epochs']} epochs x {s['epoch_frames']} frames", flush=True)
