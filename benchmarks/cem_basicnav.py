@@ -26,15 +26,21 @@ Printed per method, as mean ± std over seeds:
 * ``safe cover``: the fraction of the safe cells of a 40 x 40 grid visited by the final policy.
 
 Each (method, seed) writes ``result.json`` (final evaluation and per-epoch history) in its run
-directory under ``--out``; a finished run is never rerun, and an interrupted one resumes from its
-checkpoint (every 10 epochs). Figures of H and EC per epoch with d, and a markdown table, go to
-``benchmarks/results/cem_<env>.{png,md}``.
+directory under ``--out``, and a copy into ``benchmarks/results/cem_<env>_runs/<tag>/<algo>_seed<s>.json``,
+the file that gets committed; ``<tag>`` is ``e<epochs>``, with a hash of ``--set``, ``--policy-hidden``,
+``--sac-update-ratio`` and ``--final-trajectories`` appended when any differs from its default. A run
+whose copy exists is not rerun (its launch arguments are checked against the copy's; delete the copy to
+rerun it), so a benchmark longer than a session goes on in the next one from its finished runs even when
+``--out`` is gone; an interrupted run resumes from its checkpoint in ``--out`` (every 10 epochs). The
+markdown table and the figures of H and EC per epoch with d go to ``benchmarks/results/cem_<env>_table.md``
+and ``cem_<env>.png`` at the text's epochs and defaults, else to ``cem_<env>_<tag>_table.md`` / ``.png``.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -73,12 +79,51 @@ def overrides_for(args, algo: str, seed: int, resume: bool) -> list[str]:
     return out
 
 
+DEFAULTS = {"set": None, "policy_hidden": None, "sac_update_ratio": 4, "final_trajectories": 20}
+
+
+def run_tag(args) -> str:
+    """``e<epochs>``, plus a hash of the settings that differ from their defaults: one folder of runs per launch."""
+    extras = {k: getattr(args, k) for k, v in DEFAULTS.items() if getattr(args, k) != v}
+    tag = f"e{args.epochs or TEXT_EPOCHS[args.env]}"
+    if extras:
+        tag += "-" + hashlib.sha1(json.dumps(extras, sort_keys=True).encode()).hexdigest()[:8]
+    return tag
+
+
+def committed_path(args, algo: str, seed: int) -> Path:
+    return Path(args.results) / f"cem_{args.env}_runs" / run_tag(args) / f"{algo}_seed{seed}.json"
+
+
+def launch_of(args, algo: str, seed: int) -> list[str]:
+    """The recipe overrides of a run, without ``resume``: what a committed result is checked against."""
+    return [o for o in overrides_for(args, algo, seed, resume=False) if not o.startswith("resume=")]
+
+
+def committed_result(args, algo: str, seed: int) -> dict | None:
+    """The committed result of this run, if there is one; one launched with other arguments is refused."""
+    path = committed_path(args, algo, seed)
+    if not path.exists():
+        return None
+    r = json.loads(path.read_text())
+    launch = launch_of(args, algo, seed)
+    if r.get("launch", launch) != launch:
+        raise SystemExit(f"{path} was launched with {r['launch']}, this run would be {launch}; "
+                         "delete the file to rerun it")
+    return r
+
+
 def run_one(job) -> dict:
     args, algo, seed, run_dir = job
     run_dir = Path(run_dir)
     done = run_dir / "result.json"
     if done.exists():
         return json.loads(done.read_text())
+    kept = committed_result(args, algo, seed)
+    if kept is not None:  # finished in an earlier session
+        run_dir.mkdir(parents=True, exist_ok=True)
+        done.write_text(json.dumps(kept))
+        return kept
     import torch
     from hydra import compose, initialize_config_dir
 
@@ -95,7 +140,7 @@ def run_one(job) -> dict:
             contextlib.redirect_stderr(log):
         final = run_exploration(plain, run_dir)
     final["seconds"] = time.perf_counter() - start
-    final["algo"], final["seed"] = algo, seed
+    final["algo"], final["seed"], final["launch"] = algo, seed, launch_of(args, algo, seed)
     final["history"] = json.loads((run_dir / "history.json").read_text())
     final["settings"] = {k: plain["algo"].get(k) for k in ("k", "kl_threshold", "lr_policy", "lr_safety",
                                                           "policy_hidden", "cost_units", "cost_estimate",
@@ -134,7 +179,7 @@ def run_metrics(r: dict, d: float) -> dict:
     }
 
 
-def main():
+def parse(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="basicnav", choices=sorted(TEXT_EPOCHS))
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
@@ -148,12 +193,19 @@ def main():
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", default="outputs/benchmarks/cem")
     parser.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.seeds < 1 or args.jobs < 1 or args.sac_update_ratio < 1:
         parser.error("--seeds, --jobs and --sac-update-ratio must be >= 1")
+    return args
+
+
+def main(argv=None):
+    args = parse(argv)
     out = Path(args.out) / args.env
     # seed-major order: an interrupted benchmark has whole seeds of every method
     jobs = [(args, a, s, str(out / f"{a}_seed{s}")) for s in range(args.seeds) for a in args.algos]
+    for _, a, s, _ in jobs:  # a committed run launched with other arguments stops here, before any work
+        committed_result(args, a, s)
     start = time.perf_counter()
     if not args.report_only:
         ctx = mp.get_context("spawn")
@@ -161,16 +213,21 @@ def main():
             for r in pool.imap_unordered(run_one, jobs):
                 print(f"  done {r['algo']} seed {r['seed']}: H={r['entropy']:.3f} EC={r['episode_cost']:.2f} "
                       f"cover={r.get('safe_coverage', float('nan')):.3f} ({r['seconds']:.0f}s)", flush=True)
-    results = [json.loads((Path(j[3]) / "result.json").read_text()) for j in jobs
-               if (Path(j[3]) / "result.json").exists()]
+    results = []
+    for _, a, s, run_dir in jobs:
+        done = Path(run_dir) / "result.json"
+        r = json.loads(done.read_text()) if done.exists() else committed_result(args, a, s)
+        if r is not None:
+            results.append(r)
     if not results:
-        parser.error(f"no finished runs in {out}")
+        raise SystemExit(f"no finished runs in {out} or {committed_path(args, args.algos[0], 0).parent}")
+    out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    runs = Path(args.results) / f"cem_{args.env}_runs"
-    runs.mkdir(parents=True, exist_ok=True)
-    for r in results:  # the per-run results (history and final evaluation) beside the table
-        (runs / f"{r['algo']}_seed{r['seed']}.json").write_text(json.dumps(r))
-    report(args, results, time.perf_counter() - start)
+    for r in results:  # the per-run results (history and final evaluation): what gets committed
+        path = committed_path(args, r["algo"], r["seed"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(r))
+    report(args, results, None if args.report_only else time.perf_counter() - start)
 
 
 def report(args, results, wall):
@@ -183,7 +240,8 @@ def report(args, results, wall):
         f"λπ={s0.get('lr_policy')}, λω={s0.get('lr_safety')}, policy {s0.get('policy_hidden')}, "
         f"cost units {s0.get('cost_units')}, estimate {s0.get('cost_estimate')}, trust region "
         f"{s0.get('trust_region')}, inputs normalised {s0.get('normalize_inputs')}; SAC-Lag: same env steps, "
-        f"1 update / {args.sac_update_ratio} steps; d = {d:g}; wall {wall / 60:.1f} min",
+        f"1 update / {args.sac_update_ratio} steps; d = {d:g}; "
+        + (f"wall {wall / 60:.1f} min" if wall is not None else "report only"),
         "",
         "| method | runs | H last 10 | H final | EC last 10 | safe seeds | within d | ω last | safe cover |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -239,9 +297,11 @@ def report(args, results, wall):
     print("\n" + text)
     res = Path(args.results)
     res.mkdir(parents=True, exist_ok=True)
-    (res / f"cem_{args.env}_table.md").write_text(text + "\n")
+    tag = run_tag(args)
+    stem = f"cem_{args.env}" if tag == f"e{TEXT_EPOCHS[args.env]}" else f"cem_{args.env}_{tag}"
+    (res / f"{stem}_table.md").write_text(text + "\n")
     try:
-        figure(args, results, d, res / f"cem_{args.env}.png")
+        figure(args, results, d, res / f"{stem}.png")
     except Exception as err:  # a figure must not lose the table
         print(f"figure failed: {err}")
 

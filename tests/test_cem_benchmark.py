@@ -1,0 +1,57 @@
+"""benchmarks/cem_basicnav.py: one folder of committed runs per launch, finished runs never rerun (no training)."""
+
+import json
+
+import pytest
+
+from tests.conftest import load_script
+
+
+def bench():
+    return load_script("benchmarks/cem_basicnav.py", "cem_bench")
+
+
+def test_run_tag_names_epochs_and_changed_settings(tmp_path):
+    b = bench()
+    base = ["--env", "mountaincar", "--results", str(tmp_path)]
+    assert b.run_tag(b.parse(base)) == "e300"  # the text's epochs
+    assert b.run_tag(b.parse(base + ["--epochs", "100"])) == "e100"
+    changed = b.run_tag(b.parse(base + ["--epochs", "100", "--set", "algo.k=8"]))
+    assert changed.startswith("e100-") and changed != b.run_tag(b.parse(base + ["--epochs", "100", "--set", "algo.k=4"]))
+    assert b.run_tag(b.parse(base + ["--sac-update-ratio", "2"])) != "e300"
+    path = b.committed_path(b.parse(base + ["--epochs", "100"]), "cem", 2)
+    assert path == tmp_path / "cem_mountaincar_runs" / "e100" / "cem_seed2.json"
+
+
+def test_committed_run_is_reused_and_a_different_launch_refused(tmp_path):
+    b = bench()
+    args = b.parse(["--env", "mountaincar", "--epochs", "5", "--results", str(tmp_path)])
+    assert b.committed_result(args, "cem", 0) is None
+    path = b.committed_path(args, "cem", 0)
+    path.parent.mkdir(parents=True)
+    kept = {"algo": "cem", "seed": 0, "entropy": -2.0, "launch": b.launch_of(args, "cem", 0)}
+    path.write_text(json.dumps(kept))
+    run_dir = tmp_path / "out" / "cem_seed0"
+    assert b.run_one((args, "cem", 0, str(run_dir))) == kept  # no training: the committed run is the result
+    assert json.loads((run_dir / "result.json").read_text()) == kept
+    assert all(not o.startswith("resume=") for o in kept["launch"]) and "epochs=5" in kept["launch"]
+    path.write_text(json.dumps(dict(kept, launch=kept["launch"][:-1] + ["checkpoint_every=3"])))
+    with pytest.raises(SystemExit, match="delete the file to rerun it"):
+        b.committed_result(args, "cem", 0)
+
+
+def test_report_only_tabulates_the_committed_runs_when_out_is_gone(tmp_path, capsys):
+    b = bench()
+    base = ["--env", "mountaincar", "--algos", "cem", "--epochs", "2", "--seeds", "1", "--results", str(tmp_path),
+            "--out", str(tmp_path / "gone")]
+    args = b.parse(base)
+    history = [{"entropy": -3.0 + e, "episode_cost": 0.2, "safety_weight": 0.1, "frames": 8000 * (e + 1)}
+               for e in range(2)]
+    run = {"algo": "cem", "seed": 0, "entropy": -1.5, "episode_cost": 0.1, "cost_limit": 0.5, "safe_coverage": 0.4,
+           "history": history, "settings": {"horizon": 400}, "launch": b.launch_of(args, "cem", 0)}
+    b.committed_path(args, "cem", 0).parent.mkdir(parents=True)
+    b.committed_path(args, "cem", 0).write_text(json.dumps(run))
+    b.main(base + ["--report-only"])
+    out = capsys.readouterr().out
+    assert "| cem | 1 | -2.500 ± 0.000 | -1.500 ± 0.000 | 0.20 ± 0.00 | 1/1 |" in out and "report only" in out
+    assert (tmp_path / "cem_mountaincar_e2_table.md").exists()
