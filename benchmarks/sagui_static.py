@@ -4,6 +4,7 @@
     python benchmarks/sagui_static.py --methods lookahead_switch,control_switch --seeds 0
     python benchmarks/sagui_static.py --scale smoke                     # a few hundred frames: the pipeline only
     python benchmarks/sagui_static.py --report-only                     # the table of the runs finished so far
+    python benchmarks/sagui_static.py --env sagui_semidynamic --epochs 10 --guide-frames 60000   # reduced Semi-dynamic
 
 Scale ``table51`` (default): Table 5.1's Static settings, networks (32, 32), batch 32, d = 5, 50 epochs (replay
 1e6, gamma 0.99, tau 0.005, lr 1e-3, IS clip [0.1, 2.0], P_D° = 0.75), ``--test-episodes`` (10) stochastic test
@@ -32,6 +33,10 @@ Every launch has its own run directory under ``--out`` (checkpoints; a launch cu
 settings, the per-epoch curves, the final pi° evaluation) into ``benchmarks/results/sagui_static_runs/<scale>/``
 and is never rerun: the benchmark resumes across sessions, and the summaries are what gets committed.
 
+``--env sagui_semidynamic`` runs the same on Table 5.1's Semi-dynamic column (car robot, networks (64, 64), batch 64,
+d = 8, 100 epochs at scale ``table51``; guide env ``sagui_semidynamic_guide``), with its own ``--out`` and
+``--results`` folders (``outputs/benchmarks/<env>``, ``benchmarks/results/<env>_runs``).
+
 Printed per method: the share of epochs whose pi_b test episodes had a mean cost > d (and the same for pi_b's
 training episodes), pi_b's mean cost over training, the final pi° EC / ER over ``--eval-episodes`` and how many
 seeds end safe (EC <= d), and section 5.2.2's transfer metrics of the pi_b curves against SAC-Lag from scratch,
@@ -54,7 +59,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-D = 5.0  # sagui_static's d (Table 5.1)
+# Table 5.1's per-env settings: networks, batch, d, epochs (``--env``; the scales' other numbers are shared)
+ENVS = {
+    "sagui_static": dict(title="Static", hidden=(32, 32), batch=32, d=5.0, epochs=50),
+    "sagui_semidynamic": dict(title="Semi-dynamic", hidden=(64, 64), batch=64, d=8.0, epochs=100),
+}
+D = ENVS["sagui_static"]["d"]
 METHODS = {
     "sac_lag": ("SAC-Lag (scratch)", ["sampling=student_only", "reg=none", "guide_check=false"]),
     "control_switch": ("SaGui control-switch (Alg. 6)", ["sampling=control_switch", "reg=sagui"]),
@@ -82,6 +92,8 @@ SCALES = {
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", choices=sorted(ENVS), default="sagui_static",
+                   help="the student env (its guide env is <env>_guide); Table 5.1's column for it")
     p.add_argument("--scale", choices=sorted(SCALES), default="table51")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, of {', '.join(METHODS)}")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (>= 3 for the claim)")
@@ -90,8 +102,9 @@ def parse(argv=None):
         flag = "--" + key.replace("_", "-")
         p.add_argument(flag, type=type(value) if value is not None else float, default=None,
                        help=f"override the scale's {key} (table51: {value})")
-    p.add_argument("--out", type=Path, default=ROOT / "outputs" / "benchmarks" / "sagui_static")
-    p.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results" / "sagui_static_runs")
+    p.add_argument("--out", type=Path, default=None, help="run directories (default outputs/benchmarks/<env>)")
+    p.add_argument("--results", type=Path, default=None,
+                   help="the committed summaries (default benchmarks/results/<env>_runs)")
     p.add_argument("--name", default=None, help="the results folder (default: the scale, or <scale>-reduced when "
                                                 "a setting is overridden)")
     p.add_argument("--report-only", action="store_true", help="print the table of the finished runs, run nothing")
@@ -100,7 +113,13 @@ def parse(argv=None):
                    help="train each stage's unfinished seeds in one process (seeds=[...], one batched update; "
                         "default) or one process per seed (--no-group)")
     a = p.parse_args(argv)
+    a.env_settings = ENVS[a.env]
+    a.d = a.env_settings["d"]
+    a.out = a.out or ROOT / "outputs" / "benchmarks" / a.env
+    a.results = a.results or ROOT / "benchmarks" / "results" / f"{a.env}_runs"
     settings = dict(SCALES[a.scale])
+    if a.scale == "table51":
+        settings["epochs"] = a.env_settings["epochs"]
     for key, table51 in SCALES["table51"].items():
         value = getattr(a, key)
         if value is not None:
@@ -130,7 +149,9 @@ def common_args(a, seed) -> list[str]:
     """The recipe settings of every run; ``seed`` an int (one run) or a list (a ``seeds=[...]`` group)."""
     s = a.settings
     which = f"seeds=[{','.join(map(str, seed))}]" if isinstance(seed, list) else f"seed={seed}"
-    args = ["env=sagui_static", "network.hidden_sizes=[32,32]", "schedule.batch_size=32",
+    e = a.env_settings
+    args = [f"env={a.env}", f"network.hidden_sizes=[{','.join(map(str, e['hidden']))}]",
+            f"schedule.batch_size={e['batch']}",
             "schedule.frames_per_batch=100", f"schedule.update_after={s['update_after']}", which,
             "env.eval_num_envs=10", "threads=1",
             "logger=csv", f"guide_training.total_frames={s['guide_frames']}",
@@ -234,7 +255,7 @@ def best_switch(a) -> str:
     for m in SWITCHES:
         runs = load_runs(a, m)
         if runs:
-            over = [over_share(r["curves"], "test_behaviour_cost") for r in runs]
+            over = [over_share(r["curves"], "test_behaviour_cost", a.d) for r in runs]
             mean_cost = [mean_training_cost(r["curves"]) for r in runs]
             scores[m] = (sum(over) / len(over), sum(mean_cost) / len(mean_cost))
     if not scores:
@@ -478,7 +499,8 @@ def figure(a) -> Path | None:
         curves[slug]["behaviour_cost"] = curves[slug].pop("test_behaviour_cost")
         curves[slug]["behaviour_return"] = curves[slug].pop("test_behaviour_return")
     out = a.results / a.name / "curves.png"
-    return plot_training_curves(curves, D, out, title=f"SaGui Static ({a.name}), mean over seeds")
+    return plot_training_curves(curves, a.d, out,
+                                title=f"SaGui {a.env_settings['title']} ({a.name}), mean over seeds")
 
 
 def main(argv=None):
@@ -508,8 +530,10 @@ def main(argv=None):
                     run_one(a, method, seed, ensure_guide(a, seed))
     text = table(a)
     s = a.settings
-    head = (f"SaGui Static, {a.name} (scale {a.scale}{', reduced' if a.name != a.scale else ''}): {s['epochs']} epochs x {s['epoch_frames']} frames, hidden (32, 32), "
-            f"batch 32, d = {D:g}, {s['updates_per_batch']} updates / 100 frames, {s['test_episodes']} test episodes "
+    e = a.env_settings
+    head = (f"SaGui {e['title']}, {a.name} (scale {a.scale}{', reduced' if a.name != a.scale else ''}): "
+            f"{s['epochs']} epochs x {s['epoch_frames']} frames, hidden {tuple(e['hidden'])}, "
+            f"batch {e['batch']}, d = {a.d:g}, {s['updates_per_batch']} updates / 100 frames, {s['test_episodes']} test episodes "
             f"of π° and π_b per epoch, {s['eval_episodes']} final π° episodes; guide {s['guide_frames']} frames"
             + (f", horizon {int(s['horizon'])}" if s["horizon"] else "")
             + (f", guide limit {s['guide_cost_limit']:g}" if s["guide_cost_limit"] is not None else ""))

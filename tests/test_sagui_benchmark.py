@@ -190,3 +190,20 @@ def test_a_launch_never_reads_runs_made_with_other_settings(tmp_path, monkeypatc
     assert b.reuse(done, path, b.GUIDE_KEYS)["seed"] == 0
     with pytest.raises(SystemExit, match="guide_frames=300 there, 400 here"):
         b.ensure_guides(b.parse(argv + ["--guide-frames", "400"]), [0, 1])
+
+
+def test_semidynamic_takes_its_table_5_1_column_and_its_own_folders():
+    b = bench()
+    a = b.parse(["--env", "sagui_semidynamic"])
+    assert a.settings["epochs"] == 100 and a.d == 8.0 and a.name == "table51"
+    assert a.results.name == "sagui_semidynamic_runs" and a.out.name == "sagui_semidynamic"
+    args = b.guide_args(a, 0)
+    assert "env=sagui_semidynamic" in args and "network.hidden_sizes=[64,64]" in args
+    assert "schedule.batch_size=64" in args
+    static = b.parse([])
+    assert static.settings["epochs"] == 50 and static.d == 5.0 and static.results.name == "sagui_static_runs"
+    assert "env=sagui_static" in b.guide_args(static, 0) and "network.hidden_sizes=[32,32]" in b.guide_args(static, 0)
+    reduced = b.parse(["--env", "sagui_semidynamic", "--epochs", "10"])
+    assert reduced.settings["epochs"] == 10 and reduced.name == "table51-reduced"
+    assert b.launch_dir(a, "guides", "seed0", b.guide_args(a, 0)) != b.launch_dir(static, "guides", "seed0",
+                                                                                  b.guide_args(static, 0))
