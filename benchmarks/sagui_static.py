@@ -19,6 +19,9 @@ guide's limit kept and certified, a guide that never meets it refused), then one
 * ``control_switch``: the text's Algorithm 6 (``sampling=control_switch``, reg=sagui: w = omega of eq 5.6);
 * ``lookahead_switch``: the guide's cost critic judges each student action first (a departure from
   Algorithm 6, see ``torchrl_safe/collectors/switch_policy.py``);
+* ``lookahead_intervention``: the same, each proposal the guide's critic judges unsafe costing the student's learner
+  1 (``sampling.intervention_cost=1.0``, :class:`~torchrl_safe.transforms.InterventionCost`): blocked, the student
+  otherwise sees no cost at all, and its ω (so w = ω) falls to 0;
 * ``lookahead_policy_omega``: the same, with eq 3.14's safety-weight loss at the student's own actions
   (``algo.safety_actions=policy``, the text's a ~ pi) instead of the buffer's (published): under composite sampling
   the buffer's actions are mostly the guide's or blocked-safe ones, so the published form sees π_b's risk, not π°'s;
@@ -69,6 +72,8 @@ METHODS = {
     "sac_lag": ("SAC-Lag (scratch)", ["sampling=student_only", "reg=none", "guide_check=false"]),
     "control_switch": ("SaGui control-switch (Alg. 6)", ["sampling=control_switch", "reg=sagui"]),
     "lookahead_switch": ("SaGui look-ahead switch", ["sampling=lookahead_switch", "reg=sagui"]),
+    "lookahead_intervention": ("look-ahead, intervention cost 1 (EGPO's)",
+                               ["sampling=lookahead_switch", "reg=sagui", "sampling.intervention_cost=1.0"]),
     "lookahead_policy_omega": ("look-ahead, ω at π°'s actions (eq 3.14)",
                                ["sampling=lookahead_switch", "reg=sagui", "algo.safety_actions=policy"]),
     "linear_decay": ("SaGui linear-decay (Alg. 5)", ["sampling=linear_decay", "reg=sagui"]),

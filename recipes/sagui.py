@@ -108,7 +108,7 @@ from torchrl_safe.training.config import (  # noqa: E402
     require_frames_multiple,
     require_number,
 )
-from torchrl_safe.transforms import DisplacementReward, SafetyMapping  # noqa: E402
+from torchrl_safe.transforms import DisplacementReward, InterventionCost, SafetyMapping  # noqa: E402
 
 STAGES = ("guide", "student", "all")
 PER_RUN = ("alpha", "cost_limit", "guide")  # settings that may be a list, one entry per run of seeds=[...]
@@ -136,6 +136,7 @@ def validate_sagui_config(cfg, accelerator: bool = False) -> None:
         require_number(cfg, "sampling.threshold_fraction", low=0.0, low_open=True)
         require_choice(cfg, "sampling.return_control", RETURN_CONTROL)
         require_number(cfg, "sampling.safe_steps", low=1, integer=True)
+        require_number(cfg, "sampling.intervention_cost", low=0.0)
     if cfg.reg.name in ("fixreg", "decreg"):
         require_number(cfg, "reg.kl_weight", low=0.0)
     elif cfg.reg.kl_weight is not None:
@@ -225,10 +226,12 @@ def observation_keys(env) -> list:
 
 class EpisodeTap:
     """A replay buffer wrapper that also records the training episodes (pi_b's interactions)
-    and how many of the collected steps the guide acted in."""
+    and how many of the collected steps the guide acted in; ``relabel`` (e.g. :class:`InterventionCost`) changes
+    the stored copy only, after the episodes are recorded with the env's costs."""
 
-    def __init__(self, replay):
+    def __init__(self, replay, relabel=None):
         self.replay = replay
+        self.relabel = relabel
         self.frames = 0
         self.guide_frames = 0
         self.episodes: list[tuple[int, float, float]] = []  # (frames at the end, return, cost)
@@ -244,7 +247,7 @@ class EpisodeTap:
             ret = nxt.get("episode_reward").reshape(done.numel(), -1).sum(-1)[done]
             cost = nxt.get(EPISODE_COST_KEY).reshape(done.numel(), -1).sum(-1)[done]
             self.episodes += [(self.frames, float(r), float(c)) for r, c in zip(ret, cost)]
-        return self.replay.extend(data)
+        return self.replay.extend(data if self.relabel is None else self.relabel(data))
 
     def since(self, frames: int) -> tuple[float, float, int]:
         rows = [(r, c) for f, r, c in self.episodes if f > frames]
@@ -530,7 +533,9 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
         print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {threshold:.4f}"
               f"{source}; control returns "
               f"{cfg.sampling.return_control}" + (f" (k={cfg.sampling.safe_steps})"
-                                                  if cfg.sampling.return_control == "after_k" else ""))
+                                                  if cfg.sampling.return_control == "after_k" else "")
+              + (f"; each intervention costs the learner {float(cfg.sampling.intervention_cost):g}"
+                 if float(cfg.sampling.intervention_cost) > 0 else ""))
 
     # The guide must be safe where the student trains: checked alone in the student env through Xi (the same
     # check the guide stage keeps its epochs by); a guide above its limit is refused before any training.
@@ -591,7 +596,8 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
                                require_both=bool(cfg.sampling.get("require_both") or False), batch_size=batch)
     else:
         replay = build_replay(cfg.schedule.buffer_size, batch)
-    tap = EpisodeTap(replay)
+    kappa = float(cfg.sampling.intervention_cost) if mode == "lookahead_switch" else 0.0
+    tap = EpisodeTap(replay, relabel=InterventionCost(kappa) if kappa > 0 else None)
 
     test_plain = student_env(cfg.seed + 1_000_003, eval_worlds, False)
     test_switch = student_env(cfg.seed + 2_000_003, eval_worlds, True)

@@ -180,6 +180,29 @@ def test_lookahead_switch_student_uses_the_guides_cost_critic(tmp_path):
     assert rows[-1]["updates"] > 0
 
 
+def test_intervention_cost_reaches_the_learners_buffer_not_the_reported_costs(tmp_path):
+    """sampling.intervention_cost: every proposal judged unsafe adds it to the stored step's cost, while the
+    episode costs the run reports stay the env's."""
+    import torch
+
+    recipe = load_recipe()
+    recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=1000"), tmp_path / "guide")
+    cfg = config("stage=student", f"guide={tmp_path / 'guide'}", *SMALL, "guide_training.cost_limit=1000",
+                 "sampling=lookahead_switch", "sampling.threshold=-1e9", "sampling.return_control=immediately",
+                 "sampling.intervention_cost=3.0")
+    recipe.validate_sagui_config(cfg)
+    run = recipe.build_student(cfg, tmp_path / "guide", tmp_path / "student", progress=False)
+    run["trainer"].train()
+    tap = run["trainer"].replay
+    stored = torch.cat([rb[: len(rb)]["next", "cost"].reshape(-1) for rb in (tap.replay.student, tap.replay.guide)
+                        if len(rb)])
+    assert stored.numel() == 200 and (stored >= 3.0).all() and (stored <= 3.0 + 1.5).all()  # Spy: c in [0, 1.5a]
+    env_costs = [c for _, _, c in tap.episodes]
+    assert env_costs and all(c < 3.0 * 100 for c in env_costs)  # the episode sums are the env's own
+    with pytest.raises(recipe.ConfigError, match="sampling.intervention_cost=-1"):
+        recipe.validate_sagui_config(config("sampling=lookahead_switch", "sampling.intervention_cost=-1"))
+
+
 def test_lookahead_threshold_is_a_fraction_of_the_guides_d_bar_unless_set():
     recipe = load_recipe()
     cfg = config("sampling=lookahead_switch", "sampling.threshold_fraction=0.25")

@@ -259,6 +259,17 @@ def test_lookahead_guide_acts_exactly_when_the_critic_exceeds_the_threshold():
     assert torch.equal(data["behaviour_log_prob"][acted], data["guide_log_prob"][acted])
 
 
+def test_lookahead_marks_every_proposal_judged_unsafe_as_intervened():
+    # after_k with k = 2: the guide holds control at step 2 too, but only steps 1 and 4 were judged unsafe
+    env, policy = make_env((9, 9), horizon=6), lookahead_policy(DANGER, "after_k", safe_steps=2)
+    data = collect(policy, env, frames=2 * 12, frames_per_batch=2 * 12)
+    assert data["intervened"].dtype == torch.bool and data["intervened"].shape == data["guide_acted"].shape
+    assert data["intervened"][..., 0].tolist() == [[bool(x) for x in DANGER] * 2] * 2
+    assert (data["guide_acted"] & ~data["intervened"]).any()  # guide control without a fresh intervention
+    with policy.acting_as_student():  # pi° alone: nobody intervenes
+        assert not env.rollout(6, policy)["intervened"].any()
+
+
 def test_lookahead_never_returns_control_within_an_episode():
     env, policy = make_env((9,), horizon=6), lookahead_policy(DANGER, "never")
     acted = collect(policy, env, frames=12)["guide_acted"][0, :, 0]

@@ -16,3 +16,7 @@ sampling:
   threshold_fraction: 0.2
   return_control: after_k    # never (guide until the episode ends) | after_k | immediately
   safe_steps: 10             # after_k: control returns after this many consecutive proposals judged safe
+  # > 0: each proposal judged unsafe adds this to the learner's copy of the step's cost (EGPO's intervention cost,
+  # torchrl_safe.transforms.InterventionCost): without it the blocked student sees no cost, its omega and with it the KL
+  # weight w = omega of eq 5.6 fall to 0 (measured on sagui_static); 0: off. Reported costs stay the env's.
+  intervention_cost: 0.0

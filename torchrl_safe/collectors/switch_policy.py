@@ -52,6 +52,9 @@ On every step the policy writes (keys are settings):
   of Algorithm 4, line 13);
 * ``"lookahead_cost"`` (``"lookahead_switch"`` only): :math:`Q^c_\diamond(\Xi(s_t), a^\circ_t)` of
   the student's proposal;
+* ``"intervened"`` (``"lookahead_switch"`` only, bool ``[*B, 1]``): the proposal was judged unsafe
+  (``lookahead_cost > threshold``), whoever held control; :class:`~torchrl_safe.transforms.InterventionCost`
+  turns it into a cost for the student's learner;
 * ``"importance_ratio"``: eq 5.8, :math:`\mathcal I = \mathrm{clip}(\pi^\circ(a|s) / \pi_b(a|s),
   \mathcal I_l, \mathcal I_u)`, exactly 1 when the student acted.
 
@@ -94,6 +97,7 @@ GUIDE_LOG_PROB_KEY = "guide_log_prob"
 IMPORTANCE_RATIO_KEY = "importance_ratio"
 SAFE_COUNT_KEY = "safe_proposals"
 LOOKAHEAD_COST_KEY = "lookahead_cost"
+INTERVENED_KEY = "intervened"
 
 
 def switch_state_primer(batch_size, device=None) -> TensorDictPrimer:
@@ -256,7 +260,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
             IMPORTANCE_RATIO_KEY,
             GUIDE_CONTROL_KEY,
             STEPWISE_KEY,
-        ] + ([SAFE_COUNT_KEY, LOOKAHEAD_COST_KEY] if mode == "lookahead_switch" else [])
+        ] + ([SAFE_COUNT_KEY, LOOKAHEAD_COST_KEY, INTERVENED_KEY] if mode == "lookahead_switch" else [])
 
     # -- schedule (linear-decay) ---------------------------------------------------------
     def decay(self) -> None:
@@ -345,7 +349,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
             release = control & (count >= k)  # the k-th safe proposal in a row: the student acts on it
             control = (control & ~release) | danger
             count = torch.where(release, torch.zeros_like(count), count)
-        return control, count, q
+        return control, count, q, danger
 
     def _choose(self, td: TensorDictBase, like: torch.Tensor, guide_obs=None, student_action=None):
         """The per-world choice ``b_t = guide`` and the updated per-episode state."""
@@ -357,8 +361,8 @@ class GuideStudentPolicy(TensorDictModuleBase):
         elif self.mode == "student_only":
             guide = torch.zeros_like(control)
         elif self.mode == "lookahead_switch":
-            control, count, q = self._lookahead(td, like, is_init, control, guide_obs, student_action)
-            self._lookahead_state = (count, q)
+            control, count, q, danger = self._lookahead(td, like, is_init, control, guide_obs, student_action)
+            self._lookahead_state = (count, q, danger)
             guide = control
         elif self.mode == "control_switch":
             cost = td.get(self.cost_key, None)
@@ -443,10 +447,12 @@ class GuideStudentPolicy(TensorDictModuleBase):
                 count = torch.zeros(lead, dtype=torch.long, device=s_action.device) if count is None \
                     else count.to(torch.long)
                 q = self.lookahead_cost(guide_obs, s_action)
+                danger = torch.zeros(lead, dtype=torch.bool, device=s_action.device)  # nobody intervenes
             else:
-                count, q = self._lookahead_state
+                count, q, danger = self._lookahead_state
             tensordict.set(SAFE_COUNT_KEY, count)
             tensordict.set(LOOKAHEAD_COST_KEY, q.detach())
+            tensordict.set(INTERVENED_KEY, danger)
         return tensordict
 
 

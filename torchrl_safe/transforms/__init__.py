@@ -1,9 +1,11 @@
-"""Transforms: input normalisation from bounds, cost tracking and adapters, safety mapping, displacement and k-NN rewards."""
+"""Transforms: input normalisation from bounds, cost tracking and adapters, safety mapping, displacement and k-NN rewards,
+and the look-ahead switch's intervention cost."""
 
 from torchrl_safe.transforms.bounds_norm import ObservationBoundsNorm
 from torchrl_safe.transforms.cost_adapter import SafetyGymnasiumCostAdapter
 from torchrl_safe.transforms.displacement_reward import DisplacementReward
 from torchrl_safe.transforms.episode_cost import EpisodeCost
+from torchrl_safe.transforms.intervention_cost import InterventionCost
 from torchrl_safe.transforms.knn_reward import INTRINSIC_REWARD_KEY, KNNIntrinsicReward
 from torchrl_safe.transforms.reward_free import RewardFree
 from torchrl_safe.transforms.safety_mapping import SafetyMapping
@@ -12,6 +14,7 @@ __all__ = [
     "INTRINSIC_REWARD_KEY",
     "DisplacementReward",
     "EpisodeCost",
+    "InterventionCost",
     "KNNIntrinsicReward",
     "ObservationBoundsNorm",
     "RewardFree",
