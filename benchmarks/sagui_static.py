@@ -25,6 +25,10 @@ guide's limit kept and certified, a guide that never meets it refused), then one
 * ``lookahead_policy_omega``: the same, with eq 3.14's safety-weight loss at the student's own actions
   (``algo.safety_actions=policy``, the text's a ~ pi) instead of the buffer's (published): under composite sampling
   the buffer's actions are mostly the guide's or blocked-safe ones, so the published form sees π_b's risk, not π°'s;
+* ``lookahead_blocked``: ``lookahead_policy_omega`` with the blocked proposals teaching the student's cost critic
+  (``sampling.proposal_cost_weight=1.0``, :class:`~torchrl_safe.objectives.DistillationLoss`): where the guide blocked
+  a proposal, Q^c(s, a_student) is lifted to at least the guide's judgement of it, so π°'s own risk shows in its
+  critic, its ω and w = ω, although it never paid that cost;
 * ``linear_decay``: Algorithm 5;
 * ``fixreg`` / ``decreg``: the FIXREG / DECREG KL weights with the best switch (``--best-switch``; ``auto`` =
   whichever of control_switch and lookahead_switch has the lower share of epochs with pi_b cost > d so far).
@@ -76,6 +80,9 @@ METHODS = {
                                ["sampling=lookahead_switch", "reg=sagui", "sampling.intervention_cost=1.0"]),
     "lookahead_policy_omega": ("look-ahead, ω at π°'s actions (eq 3.14)",
                                ["sampling=lookahead_switch", "reg=sagui", "algo.safety_actions=policy"]),
+    "lookahead_blocked": ("look-ahead, blocked proposals teach Q^c, ω at π°'s actions",
+                          ["sampling=lookahead_switch", "reg=sagui", "algo.safety_actions=policy",
+                           "sampling.proposal_cost_weight=1.0"]),
     "linear_decay": ("SaGui linear-decay (Alg. 5)", ["sampling=linear_decay", "reg=sagui"]),
     "fixreg": ("FIXREG (best switch)", ["reg=fixreg"]),
     "decreg": ("DECREG (best switch)", ["reg=decreg"]),

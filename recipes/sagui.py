@@ -137,6 +137,7 @@ def validate_sagui_config(cfg, accelerator: bool = False) -> None:
         require_choice(cfg, "sampling.return_control", RETURN_CONTROL)
         require_number(cfg, "sampling.safe_steps", low=1, integer=True)
         require_number(cfg, "sampling.intervention_cost", low=0.0)
+        require_number(cfg, "sampling.proposal_cost_weight", low=0.0)
     if cfg.reg.name in ("fixreg", "decreg"):
         require_number(cfg, "reg.kl_weight", low=0.0)
     elif cfg.reg.kl_weight is not None:
@@ -535,7 +536,9 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
               f"{cfg.sampling.return_control}" + (f" (k={cfg.sampling.safe_steps})"
                                                   if cfg.sampling.return_control == "after_k" else "")
               + (f"; each intervention costs the learner {float(cfg.sampling.intervention_cost):g}"
-                 if float(cfg.sampling.intervention_cost) > 0 else ""))
+                 if float(cfg.sampling.intervention_cost) > 0 else "")
+              + (f"; blocked proposals teach the cost critic (weight {float(cfg.sampling.proposal_cost_weight):g})"
+                 if float(cfg.sampling.proposal_cost_weight) > 0 else ""))
 
     # The guide must be safe where the student trains: checked alone in the student env through Xi (the same
     # check the guide stage keeps its epochs by); a guide above its limit is refused before any training.
@@ -581,6 +584,8 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
         damping_scale=critic_cfg.get("damping_scale", 0.0),
         safety_lr_multiplier=critic_cfg.get("safety_lr_multiplier", 1.0),
         safety_actions=cfg.algo.get("safety_actions", "buffer"),  # "policy": eq 3.14 at pi°'s own actions
+        # the look-ahead switch: the guide's judgement of the proposals it blocked lifts the student's cost critic
+        proposal_cost_weight=float(cfg.sampling.proposal_cost_weight) if mode == "lookahead_switch" else 0.0,
         action_dim=act_dim,
     )
 

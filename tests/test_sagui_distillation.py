@@ -166,3 +166,65 @@ def test_published_ratio_inside_the_squared_critic_error():
     for key in ("loss_qvalue", "loss_cost"):  # ((target - Q) * 0.5)^2 = 0.25 (target - Q)^2
         assert outs[1][key].item() == pytest.approx(0.25 * outs[0][key].item(), rel=1e-4), key
     assert outs[1]["loss_actor"].item() == pytest.approx(0.5 * outs[0]["loss_actor"].item(), rel=1e-4)
+
+
+# -- the look-ahead switch's blocked proposals (proposal_cost_weight, not in the text) ---------------------------
+def proposal_batch(n=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    td = toy_batch(n)
+    td["observation"] = torch.randn(n, 1, generator=g)
+    td["proposal"] = torch.rand(n, 1, generator=g) * 2 - 1
+    td["lookahead_cost"] = 2.0 + torch.rand(n, 1, generator=g)
+    td["intervened"] = torch.arange(n)[:, None] % 3 == 0
+    return td
+
+
+def test_blocked_proposal_term_is_the_hinge_below_the_guides_judgement():
+    loss = make_loss("sagui", proposal_cost_weight=2.0)
+    td = proposal_batch()
+    out = loss(td.clone())
+    with torch.no_grad():
+        net = loss.cost_critic.cost_network
+        value = net(TensorDict({"observation": td["observation"], "action": td["proposal"]}, [32]))["cost_value"]
+        gap = (td["lookahead_cost"] - value).clamp_min(0.0)
+        expected = (2.0 * 0.5 * td["intervened"].float() * gap.pow(2)).mean()
+    assert expected > 0
+    torch.testing.assert_close(out["loss_proposal_cost"], expected)
+    # only the cost critic learns from it (the actor and the reward critics see no gradient)
+    out["loss_proposal_cost"].backward()
+    cost_grads = [p.grad for p in loss.cost_critic.cost_network_params.values(True, True)]
+    assert any(g is not None and g.abs().sum() > 0 for g in cost_grads)
+    for p in list(loss.actor_network_params.values(True, True)) + list(loss.qvalue_network_params.values(True, True)):
+        assert p.grad is None or p.grad.abs().sum() == 0
+    # nothing blocked: no term; weight 0: no term and none of its entries read
+    none_blocked = td.clone()
+    none_blocked["intervened"] = torch.zeros(32, 1, dtype=torch.bool)
+    assert loss(none_blocked)["loss_proposal_cost"].item() == 0.0
+    plain = make_loss("sagui")
+    assert "loss_proposal_cost" not in plain(td.exclude("proposal", "lookahead_cost", "intervened")).keys()
+    assert "proposal" in loss.in_keys and "proposal" not in plain.in_keys
+
+
+def test_blocked_proposal_term_lifts_the_students_cost_value_to_the_judgement():
+    loss = make_loss("sagui", proposal_cost_weight=1.0)
+    opt = torch.optim.Adam(loss.cost_critic.parameters(), lr=1e-2)
+    td = proposal_batch(n=30)
+    blocked = td["intervened"][:, 0]
+    net = loss.cost_critic.cost_network
+    for _ in range(300):
+        out = loss(td.clone())
+        opt.zero_grad()
+        out["loss_proposal_cost"].backward()
+        opt.step()
+    with torch.no_grad():
+        value = net(TensorDict({"observation": td["observation"], "action": td["proposal"]}, [30]))["cost_value"]
+    assert (value[blocked] >= 0.9 * td["lookahead_cost"][blocked]).all()
+
+
+def test_blocked_proposal_term_names_what_it_lacks_and_refuses_bad_weights():
+    loss = make_loss("sagui", proposal_cost_weight=1.0)
+    with pytest.raises(KeyError, match="proposal"):
+        loss(proposal_batch().exclude("proposal"))
+    for bad in (-1.0, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="proposal_cost_weight"):
+            make_loss("sagui", proposal_cost_weight=bad)

@@ -203,6 +203,34 @@ def test_intervention_cost_reaches_the_learners_buffer_not_the_reported_costs(tm
         recipe.validate_sagui_config(config("sampling=lookahead_switch", "sampling.intervention_cost=-1"))
 
 
+def test_blocked_proposals_reach_the_students_cost_critic(tmp_path):
+    """sampling.proposal_cost_weight: the buffer keeps each step's judged proposal and the student's loss has the
+    blocked-proposal term with that weight; off (0) in every other run."""
+    import torch
+
+    recipe = load_recipe()
+    recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=1000"), tmp_path / "guide")
+    cfg = config("stage=student", f"guide={tmp_path / 'guide'}", *SMALL, "guide_training.cost_limit=1000",
+                 "sampling=lookahead_switch", "sampling.threshold=-1e9", "sampling.return_control=immediately",
+                 "sampling.proposal_cost_weight=2.0", "algo.safety_actions=policy")
+    recipe.validate_sagui_config(cfg)
+    run = recipe.build_student(cfg, tmp_path / "guide", tmp_path / "student", progress=False)
+    assert run["loss"].proposal_cost_weight == 2.0
+    run["trainer"].train()
+    guide_buffer = run["trainer"].replay.replay.guide
+    stored = guide_buffer[: len(guide_buffer)]
+    assert len(guide_buffer) == 200 and stored["intervened"].all()  # every proposal blocked
+    assert stored["proposal"].shape == stored["action"].shape and not torch.equal(stored["proposal"], stored["action"])
+    out = run["loss"](stored[:16].clone())
+    assert out["loss_proposal_cost"].item() >= 0.0 and "loss_proposal_cost" in run["loss"].out_keys
+    plain = recipe.build_student(config("stage=student", f"guide={tmp_path / 'guide'}", *SMALL,
+                                        "guide_training.cost_limit=1000", "sampling=lookahead_switch"),
+                                 tmp_path / "guide", tmp_path / "plain", progress=False)
+    assert plain["loss"].proposal_cost_weight == 0.0
+    with pytest.raises(recipe.ConfigError, match="sampling.proposal_cost_weight=-1"):
+        recipe.validate_sagui_config(config("sampling=lookahead_switch", "sampling.proposal_cost_weight=-1"))
+
+
 def test_lookahead_threshold_is_a_fraction_of_the_guides_d_bar_unless_set():
     recipe = load_recipe()
     cfg = config("sampling=lookahead_switch", "sampling.threshold_fraction=0.25")

@@ -338,3 +338,15 @@ def test_tensor_level_actors_give_the_distributions_numbers(mode):
     td = make_env().reset()
     loc = fast._params("student", td.select(*fast.student.in_keys))[0]
     assert torch.allclose(loc, fast.student.get_dist(td.select(*fast.student.in_keys)).loc)
+
+
+def test_lookahead_records_the_proposal_it_judged_whoever_acted():
+    # Q^c = a: the judged value is the proposal itself, so "proposal" must be what "lookahead_cost" scored
+    env, policy = make_env((9, 9, 9), horizon=6), lookahead_policy([0.0], "immediately", action_scale=1.0,
+                                                                    threshold=0.0)
+    data = collect(policy, env, frames=3 * 30)
+    acted = data["guide_acted"][..., 0]
+    assert data["proposal"].shape == data["action"].shape
+    assert torch.equal(data["lookahead_cost"], data["proposal"])
+    assert torch.equal(data["proposal"][~acted], data["action"][~acted])  # the student's own executed action
+    assert (data["proposal"][acted] > 0).all() and not torch.equal(data["proposal"][acted], data["action"][acted])

@@ -48,6 +48,10 @@ def _batch(seed, student=False):
     if student:  # what GuideStudentPolicy writes: log pi_guide(a|Xi(s)) and the ratio of eq 5.8
         td["guide_log_prob"] = -3.0 * torch.rand(B, 1, generator=g)
         td["importance_ratio"] = 0.1 + 1.9 * torch.rand(B, 1, generator=g)
+        # the look-ahead switch's proposal, the guide's judgement of it and whether it was blocked
+        td["proposal"] = torch.rand(B, ACT, generator=g) * 2 - 1
+        td["lookahead_cost"] = 3.0 * torch.rand(B, 1, generator=g)
+        td["intervened"] = torch.rand(B, 1, generator=g) < 0.5
     return td
 
 
@@ -102,6 +106,10 @@ STUDENT_CASES = {  # SaGui's student (DistillationLoss): every regularization, b
                                     "guide_log_prob_min": -2.0}),
     "none": ("expected", {"regularization": "none"}),
     "sagui_policy_omega": ("expected", {"regularization": "sagui", "safety_actions": "policy"}),
+    "blocked_proposals": ("expected", {"regularization": "sagui", "safety_actions": "policy",
+                                       "proposal_cost_weight": 2.0}),
+    "blocked_proposals_gaussian": ("gaussian", {"regularization": "fixreg", "kl_weight": 0.3,
+                                                "proposal_cost_weight": 0.5}),
 }
 
 
@@ -112,9 +120,12 @@ def test_one_student_update_equals_single_students(case, monkeypatch):
     from torchrl_safe.objectives import DistillationLoss, VectorizedDistillation
 
     critic, kwargs = STUDENT_CASES[case]
+    proposal = ("loss_proposal_cost",) if kwargs.get("proposal_cost_weight") else ()
     singles, twins = _compare_with_single_runs(critic, {}, case, monkeypatch, loss_class=DistillationLoss,
                                                loss_kwargs=kwargs, group_class=VectorizedDistillation,
-                                               extra_keys=("kl_weight", "importance_ratio"))
+                                               extra_keys=("kl_weight", "importance_ratio") + proposal)
+    if proposal:  # the term is live in this batch (some blocked proposals valued below the guide's judgement)
+        assert all(float(loss(_batch(s, student=True))["loss_proposal_cost"]) > 0 for s, loss in enumerate(twins))
     for s in range(S):
         torch.testing.assert_close(twins[s].kl_weight, singles[s].kl_weight)
         assert int(twins[s].updates) == int(singles[s].updates)
@@ -171,7 +182,7 @@ def _compare_with_single_runs(critic, cfg, case, monkeypatch, loss_class=WCSACLo
         single = torch.stack([o[key] for o in outs])
         torch.testing.assert_close(out[key], single.detach(), rtol=1e-5, atol=1e-6, msg=lambda m: f"{case}: {key}: {m}")
     group.optimizer.zero_grad()
-    sum(out[k].sum() for k in LOSS_KEYS).backward()
+    sum(v.sum() for k, v in out.items() if k.startswith("loss_")).backward()
     for k, p in enumerate(group.params):
         for s in range(S):
             torch.testing.assert_close(p.grad[s], grads[s][k], rtol=1e-5, atol=1e-6)

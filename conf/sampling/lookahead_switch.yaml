@@ -20,3 +20,8 @@ sampling:
   # torchrl_safe.transforms.InterventionCost): without it the blocked student sees no cost, its omega and with it the KL
   # weight w = omega of eq 5.6 fall to 0 (measured on sagui_static); 0: off. Reported costs stay the env's.
   intervention_cost: 0.0
+  # > 0: where a proposal was blocked, the student's cost critic is lifted to at least the guide's judgement of it,
+  # Q^c_guide(Xi(s), a_student) (DistillationLoss.proposal_cost_weight, a one-sided squared error): the blocked student
+  # never sees what its proposal would have cost. Pair with algo.safety_actions=policy (eq 3.14 at pi°'s actions: the
+  # buffer holds the guide's at those states). 0: off.
+  proposal_cost_weight: 0.0

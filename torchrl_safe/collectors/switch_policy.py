@@ -55,6 +55,9 @@ On every step the policy writes (keys are settings):
 * ``"intervened"`` (``"lookahead_switch"`` only, bool ``[*B, 1]``): the proposal was judged unsafe
   (``lookahead_cost > threshold``), whoever held control; :class:`~torchrl_safe.transforms.InterventionCost`
   turns it into a cost for the student's learner;
+* ``"proposal"`` (``"lookahead_switch"`` only): the student's proposed action :math:`a^\circ_t` that was judged
+  (the executed ``"action"`` where the student acted); :class:`~torchrl_safe.objectives.DistillationLoss`'s
+  ``proposal_cost_weight`` teaches the student's cost critic the guide's judgement of the proposals it blocked;
 * ``"importance_ratio"``: eq 5.8, :math:`\mathcal I = \mathrm{clip}(\pi^\circ(a|s) / \pi_b(a|s),
   \mathcal I_l, \mathcal I_u)`, exactly 1 when the student acted.
 
@@ -98,6 +101,7 @@ IMPORTANCE_RATIO_KEY = "importance_ratio"
 SAFE_COUNT_KEY = "safe_proposals"
 LOOKAHEAD_COST_KEY = "lookahead_cost"
 INTERVENED_KEY = "intervened"
+PROPOSAL_KEY = "proposal"
 
 
 def switch_state_primer(batch_size, device=None) -> TensorDictPrimer:
@@ -260,7 +264,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
             IMPORTANCE_RATIO_KEY,
             GUIDE_CONTROL_KEY,
             STEPWISE_KEY,
-        ] + ([SAFE_COUNT_KEY, LOOKAHEAD_COST_KEY, INTERVENED_KEY] if mode == "lookahead_switch" else [])
+        ] + ([SAFE_COUNT_KEY, LOOKAHEAD_COST_KEY, INTERVENED_KEY, PROPOSAL_KEY] if mode == "lookahead_switch" else [])
 
     # -- schedule (linear-decay) ---------------------------------------------------------
     def decay(self) -> None:
@@ -453,6 +457,7 @@ class GuideStudentPolicy(TensorDictModuleBase):
             tensordict.set(SAFE_COUNT_KEY, count)
             tensordict.set(LOOKAHEAD_COST_KEY, q.detach())
             tensordict.set(INTERVENED_KEY, danger)
+            tensordict.set(PROPOSAL_KEY, s_action.detach())
         return tensordict
 
 

@@ -33,10 +33,29 @@ The safety weight's loss (eq 3.14) reads the risk at the buffer's actions by def
 holds :math:`\pi_b`'s actions (the guide's wherever it acted), so that measures the behaviour policy's risk.
 ``safety_actions="policy"`` evaluates it at :math:`a \sim \pi^\circ(\cdot|s)`, eq 3.14 as the text writes it: the
 student's own risk, which is what :math:`w = \omega` is meant to react to.
+
+**Blocked proposals** (``proposal_cost_weight > 0``, **not in the text**; for SaGui's look-ahead switch): where the
+guide's cost critic judged the student's proposal :math:`a^\circ` unsafe and the guide acted instead
+(``"intervened"``), the student never sees what :math:`a^\circ` would have cost, so its cost critic learns no cost
+there and neither :math:`\omega` nor the KL weight :math:`w = \omega` rises (measured on ``sagui_static``,
+``benchmarks/results/sagui_static.md``). The term
+
+.. math::
+    \mathcal L_{prop} = \lambda_{prop}\; \mathbb E\Big[\mathbb 1_{\text{blocked}}\; \tfrac12
+    \max\big(0,\; Q^c_\diamond(\Xi(s), a^\circ) - \max_m \Gamma_m(s, a^\circ, 1)\big)^2\Big]
+
+(``loss_proposal_cost``, the batch mean over all rows, not ratio-weighted: :math:`a^\circ` is the student's own
+action) lifts the student's risk-neutral cost value :math:`\Gamma(s, a^\circ, 1)` (:math:`Q^c`; the Gaussian and
+quantile critics' mean) at the blocked proposal to at least the guide's judgement of it (``"lookahead_cost"``,
+written with ``"proposal"`` by :class:`~torchrl_safe.collectors.GuideStudentPolicy`). It is a one-sided bound: the
+guide's value is the cost of :math:`a^\circ` followed by the guide, which a student that keeps going can only exceed.
+Pair it with ``safety_actions="policy"``: the buffer holds the guide's actions at those states, so eq 3.14 at the
+buffer's actions would not see the student's risk.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -85,6 +104,8 @@ class DistillationLoss(WCSACLoss):
         ratio_in_square: put the importance ratio inside the critics' squared errors,
             ``((target - Q) ρ)²`` as the published code does, instead of weighting them by ``ρ``.
             The actor loss is weighted by ``ρ`` either way.
+        proposal_cost_weight: :math:`\lambda_{prop} \ge 0` of the blocked-proposal term (module docstring); 0 (the
+            default) leaves it out and reads none of its entries.
         **kwargs: the other :class:`WCSACLoss` settings.
     """
 
@@ -95,9 +116,15 @@ class DistillationLoss(WCSACLoss):
         Attributes:
             guide_log_prob: :math:`\\log\\pi^\\diamond(a|\\Xi(s))` of the stored action.
             sample_weight: the importance ratio of eq 5.8 (``"importance_ratio"``).
+            proposal: the student's proposed action :math:`a^\circ` (``proposal_cost_weight > 0``).
+            proposal_cost: the guide's judgement :math:`Q^c_\diamond(\Xi(s), a^\circ)` of it (``"lookahead_cost"``).
+            intervened: bool, the proposal was blocked.
         """
 
         guide_log_prob: str = "guide_log_prob"
+        proposal: str = "proposal"
+        proposal_cost: str = "lookahead_cost"
+        intervened: str = "intervened"
         sample_weight: str = "importance_ratio"
 
     default_keys = _AcceptedKeys
@@ -113,12 +140,16 @@ class DistillationLoss(WCSACLoss):
         decay_updates: int | None = None,
         guide_log_prob_min: float | None = None,
         ratio_in_square: bool = False,
+        proposal_cost_weight: float = 0.0,
         **kwargs,
     ):
         if regularization not in REGULARIZATIONS:
             raise ValueError(f"regularization={regularization!r} is not allowed; allowed: {REGULARIZATIONS}.")
         if kl_weight < 0:
             raise ValueError(f"kl_weight={kl_weight} is not allowed: it must be >= 0.")
+        if isinstance(proposal_cost_weight, bool) or not isinstance(proposal_cost_weight, (int, float)) \
+                or not math.isfinite(proposal_cost_weight) or proposal_cost_weight < 0:
+            raise ValueError(f"proposal_cost_weight={proposal_cost_weight!r} is not allowed: it is a finite number >= 0.")
         if decay_updates is not None and int(decay_updates) < 1:
             raise ValueError(f"decay_updates={decay_updates} is not allowed: it must be a positive count or None.")
         super().__init__(actor_network, qvalue_network, cost_critic, cost_limit, **kwargs)
@@ -128,6 +159,7 @@ class DistillationLoss(WCSACLoss):
         self.kl_weight_value = float(kl_weight)
         self.guide_log_prob_min = guide_log_prob_min
         self.ratio_in_square = bool(ratio_in_square)
+        self.proposal_cost_weight = float(proposal_cost_weight)
         self.register_buffer("progress", torch.zeros(()))
         self._in_keys = None
 
@@ -135,7 +167,35 @@ class DistillationLoss(WCSACLoss):
         return ["kl_weight", "importance_ratio"] + ([] if self.regularization == "none" else ["guide_log_prob"])
 
     def _extra_in_keys(self) -> list:
-        return [] if getattr(self, "regularization", "sagui") == "none" else [self.tensor_keys.guide_log_prob]
+        keys = self.tensor_keys
+        out = [] if getattr(self, "regularization", "sagui") == "none" else [keys.guide_log_prob]
+        if getattr(self, "proposal_cost_weight", 0.0):
+            out += [keys.proposal, keys.proposal_cost, keys.intervened]
+        return out
+
+    def _extra_loss_keys(self) -> list:
+        return ["loss_proposal_cost"] if getattr(self, "proposal_cost_weight", 0.0) else []
+
+    def _extra_losses(self, tensordict: TensorDictBase) -> dict:
+        if not self.proposal_cost_weight:
+            return {}
+        keys, n = self.tensor_keys, tensordict.batch_size[0]
+        entries = {}
+        for name in ("proposal", "proposal_cost", "intervened"):
+            key = getattr(keys, name)
+            value = tensordict.get(key, None)
+            if value is None:
+                raise KeyError(f"DistillationLoss(proposal_cost_weight > 0): the batch has no {key!r} entry; collect "
+                               "it with GuideStudentPolicy(mode='lookahead_switch') or set_keys("
+                               f"{name}=...).")
+            entries[name] = value
+        critic = self.cost_critic
+        proposal_td = critic._policy_td(tensordict, entries["proposal"].to(self.cost_limit.dtype))
+        value = critic.risk(proposal_td, 1.0).reshape(n, -1).amax(-1)  # [n]: the risk-neutral value of a°
+        judged = entries["proposal_cost"].reshape(n, -1).amax(-1).to(value.dtype)
+        blocked = entries["intervened"].reshape(n, -1).any(-1).to(value.dtype)
+        gap = (judged - value).clamp_min(0.0)
+        return {"loss_proposal_cost": self.proposal_cost_weight * 0.5 * blocked * gap.pow(2)}
 
     def set_progress(self, fraction: float) -> None:
         """Set the training progress :math:`p \\in [0, 1]` that ``"decreg"`` decays with."""

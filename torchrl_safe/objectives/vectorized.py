@@ -491,8 +491,21 @@ class VectorizedWCSAC(nn.Module):
             "reward_value": q.detach().mean((1, 2, 3)),
         }
         out.update(stats)
+        out.update(self._extra_losses(obs, extra))
         self._extra_stats(out, extra)
         return out
+
+    def _extra_losses(self, obs: torch.Tensor, extra: tuple) -> dict:
+        """Extra per-run losses ``{"loss_<name>": [S]}`` (``WCSACLoss._extra_losses``, batch means)."""
+        return {}
+
+    def _cost_mean(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The cost critics' risk-neutral value :math:`\Gamma(s, a, 1)` ``[S, n, M]`` at ``action`` (expected and
+        Gaussian critics: their mean), with gradients to the critics' parameters."""
+        _check(self.critic_kind in ("expected", "gaussian"), "the cost mean at given actions needs an expected or "
+                                                              "Gaussian cost critic.")
+        value = self._c_fn(self._plist(self._c_slots), obs, action)
+        return value if self.critic_kind == "expected" else value[0]
 
     def _cost_terms(self, obs, act, next_obs, next_action, cost, not_done, action, noise, weight=None):
         """The cost critic's rows ``[S, n]`` (unweighted), the risks at the buffer and policy actions and its
@@ -569,7 +582,7 @@ class VectorizedWCSAC(nn.Module):
     def update(self, td, noise: Noise | None = None) -> dict:
         """One gradient step of every run (losses, backward, Adam, Polyak); returns the detached outputs ``[S]``."""
         out = self(td, noise)
-        total = sum(out[k].sum() for k in LOSS_KEYS)
+        total = sum(v.sum() for k, v in out.items() if k.startswith("loss_"))  # LOSS_KEYS and a subclass's
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()

@@ -6,7 +6,9 @@ changes, which are the hooks this group fills in :class:`~torchrl_safe.objective
 * the reward critics' target reads :math:`r + w_s\, r^\diamond` (``"guide_log_prob"``, written at collection);
 * the entropy weight of the target and of the actor loss is :math:`\beta_s + w_s`;
 * the importance ratios of eq 5.8 (``"importance_ratio"``) weight the actor rows and the critics' rows (squared
-  with ``ratio_in_square``, the published form).
+  with ``ratio_in_square``, the published form);
+* with ``proposal_cost_weight > 0``, the blocked-proposal term ``loss_proposal_cost`` (expected and Gaussian
+  critics).
 
 :math:`w_s` is run ``s``'s KL weight, from its own safety weight :math:`\omega_s` (``regularization="sagui"`` or
 ``"published"``), fixed (``"fixreg"``), decaying with the group's update count (``"decreg"``, as each run's
@@ -25,7 +27,8 @@ import torch
 from torchrl_safe.objectives.distillation import DistillationLoss, check_progress, kl_weight_of
 from torchrl_safe.objectives.vectorized import VectorizedWCSAC, _check
 
-_SHARED = ("regularization", "kl_weight_value", "decay_updates", "ratio_in_square", "guide_log_prob_min")
+_SHARED = ("regularization", "kl_weight_value", "decay_updates", "ratio_in_square", "guide_log_prob_min",
+           "proposal_cost_weight")
 
 
 class VectorizedDistillation(VectorizedWCSAC):
@@ -49,7 +52,11 @@ class VectorizedDistillation(VectorizedWCSAC):
         self.decay_updates = first.decay_updates
         self.ratio_in_square = first.ratio_in_square
         self.guide_log_prob_min = first.guide_log_prob_min
+        self.proposal_cost_weight = first.proposal_cost_weight
         super().__init__(losses, lr=lr, tau=tau)
+        _check(not self.proposal_cost_weight or self.critic_kind in ("expected", "gaussian"),
+               "proposal_cost_weight > 0 needs an expected or Gaussian cost critic in a group (the quantile "
+               "critic's mean at the proposals is computed by single runs only).")
         self.register_buffer("updates", first.updates.detach().clone())
         self.register_buffer("progress", torch.stack([loss.progress.detach() for loss in losses]).clone())  # [S]
 
@@ -67,7 +74,17 @@ class VectorizedDistillation(VectorizedWCSAC):
     # -- the hooks ------------------------------------------------------------------------------
     def _extra_in_keys(self, first) -> list:
         keys = first.tensor_keys
-        return ([] if self.regularization == "none" else [keys.guide_log_prob]) + [keys.sample_weight]
+        proposal = [keys.proposal, keys.proposal_cost, keys.intervened] if self.proposal_cost_weight else []
+        return ([] if self.regularization == "none" else [keys.guide_log_prob]) + proposal + [keys.sample_weight]
+
+    def _extra_losses(self, obs: torch.Tensor, extra: tuple) -> dict:
+        if not self.proposal_cost_weight:  # DistillationLoss._extra_losses, per run
+            return {}
+        proposal, judged, blocked = extra[-4:-1]
+        value = self._cost_mean(obs, proposal).amax(-1)  # [S, n]
+        gap = (judged.amax(-1).to(value.dtype) - value).clamp_min(0.0)
+        rows = self.proposal_cost_weight * 0.5 * blocked.any(-1).to(value.dtype) * gap.pow(2)
+        return {"loss_proposal_cost": rows.mean(1)}
 
     def _guide_reward(self, extra: tuple) -> torch.Tensor:
         value = extra[0]

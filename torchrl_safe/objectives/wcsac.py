@@ -409,12 +409,17 @@ class WCSACLoss(LazyInKeys, LossModule):
     def _extra_out_keys(self) -> list:
         return []
 
+    def _extra_loss_keys(self) -> list:
+        """The names :meth:`_extra_losses` returns."""
+        return []
+
     @property
     def out_keys(self):
         if getattr(self, "_out_keys", None) is None:
+            losses = [*LOSS_KEYS, *self._extra_loss_keys()]
             if self.reduction == "none":
-                return list(LOSS_KEYS)
-            return [*LOSS_KEYS, *STAT_KEYS, *self.cost_critic.stat_keys, *self._extra_out_keys()]
+                return losses
+            return [*losses, *STAT_KEYS, *self.cost_critic.stat_keys, *self._extra_out_keys()]
         return self._out_keys
 
     @out_keys.setter
@@ -531,6 +536,11 @@ class WCSACLoss(LazyInKeys, LossModule):
         """A per-sample term ``[n, 1]`` added to the actor loss (a hook for SaGui)."""
         return None
 
+    def _extra_losses(self, tensordict: TensorDictBase) -> dict:
+        """Extra per-row loss terms ``{"loss_<name>": [n]}``, reduced like the others and not sample-weighted
+        (a hook: SaGui's student adds the guide's judgement of its blocked proposals here)."""
+        return {}
+
     def _add_stats(self, rows: RowBatch, out: dict) -> None:
         """Extra scalar statistics (a hook for subclasses)."""
 
@@ -613,6 +623,8 @@ class WCSACLoss(LazyInKeys, LossModule):
             "loss_entropy": rows.reduce(entropy_rows.reshape(n), reduction, None),
             "loss_safety": rows.reduce(safety_rows, reduction, None),
         }
+        for key, value in self._extra_losses(td).items():
+            out[key] = rows.reduce(value.reshape(n), reduction, None)
         tensordict.set(keys.priority, rows.scatter(td_error))
         if reduction == "none":
             td_out = TensorDict(out, rows.batch_size)
