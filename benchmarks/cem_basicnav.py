@@ -14,7 +14,9 @@ env's bounds, J_g in episode-cost units, MEPOL's trust-region semantics. Only th
 epochs is reduced (``--epochs``; the text's value is printed beside it) to fit the machine.
 SAC-Lag-RF/IR (Table 6.2) get the same number of env steps as CEM (epochs x 20 x T), one
 gradient update per ``--sac-update-ratio`` env steps, and an evaluation (20 stochastic
-trajectories) every CEM-epoch's worth of frames.
+trajectories) every CEM-epoch's worth of frames. They collect from ``--sac-envs`` (10) envs at once,
+the same steps and updates per step in 100-frame batches; on BasicNav that gave 465 frames/s against
+285 with one env (20 000 frames each, one core), the gradient updates then being most of the time.
 
 Printed per method, as mean ± std over seeds:
 
@@ -71,7 +73,7 @@ def overrides_for(args, algo: str, seed: int, resume: bool) -> list[str]:
 
         T = make_env(args.env, batch_size=1, seed=0).max_episode_steps
         per_batch = 100
-        out += [f"total_frames={epochs * N_TRAJ * T}", f"epochs={epochs * N_TRAJ}",
+        out += [f"total_frames={epochs * N_TRAJ * T}", f"epochs={epochs * N_TRAJ}", f"env.num_envs={args.sac_envs}",
                 f"schedule.frames_per_batch={per_batch}",
                 f"schedule.updates_per_batch={max(1, per_batch // args.sac_update_ratio)}",
                 "schedule.init_random_frames=500", "schedule.update_after=500", "schedule.checkpoint_every=0",
@@ -79,7 +81,7 @@ def overrides_for(args, algo: str, seed: int, resume: bool) -> list[str]:
     return out
 
 
-DEFAULTS = {"set": None, "policy_hidden": None, "sac_update_ratio": 4, "final_trajectories": 20}
+DEFAULTS = {"set": None, "policy_hidden": None, "sac_update_ratio": 4, "final_trajectories": 20, "sac_envs": 10}
 
 
 def run_tag(args) -> str:
@@ -190,12 +192,15 @@ def parse(argv=None):
     parser.add_argument("--report-only", action="store_true", help="only tabulate the finished runs in --out")
     parser.add_argument("--final-trajectories", type=int, default=20)
     parser.add_argument("--sac-update-ratio", type=int, default=4, help="env steps per SAC gradient update")
+    parser.add_argument("--sac-envs", type=int, default=10,
+                        help="SAC-Lag's parallel envs (the same env steps and updates per step; 1.6x the frames/s of "
+                             "one env on BasicNav here)")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", default="outputs/benchmarks/cem")
     parser.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
     args = parser.parse_args(argv)
-    if args.seeds < 1 or args.jobs < 1 or args.sac_update_ratio < 1:
-        parser.error("--seeds, --jobs and --sac-update-ratio must be >= 1")
+    if args.seeds < 1 or args.jobs < 1 or args.sac_update_ratio < 1 or args.sac_envs < 1:
+        parser.error("--seeds, --jobs, --sac-update-ratio and --sac-envs must be >= 1")
     return args
 
 

@@ -55,3 +55,16 @@ def test_report_only_tabulates_the_committed_runs_when_out_is_gone(tmp_path, cap
     out = capsys.readouterr().out
     assert "| cem | 1 | -2.500 ± 0.000 | -1.500 ± 0.000 | 0.20 ± 0.00 | 1/1 |" in out and "report only" in out
     assert (tmp_path / "cem_mountaincar_e2_table.md").exists()
+
+
+def test_sac_baselines_collect_from_parallel_envs_at_the_same_env_steps(tmp_path):
+    b = bench()
+    args = b.parse(["--env", "basicnav", "--epochs", "2", "--results", str(tmp_path)])
+    sac = b.overrides_for(args, "sac_lag_ir", 0, resume=False)
+    assert "env.num_envs=10" in sac and "total_frames=48000" in sac  # 2 epochs x 20 trajectories x T = 1200
+    assert not any(o.startswith("env.num_envs") for o in b.overrides_for(args, "cem", 0, resume=False))
+    assert b.run_tag(args) == "e2"  # the default: CEM and MEPOL runs committed before --sac-envs keep their folder
+    one = b.parse(["--env", "basicnav", "--epochs", "2", "--sac-envs", "1", "--results", str(tmp_path)])
+    assert "env.num_envs=1" in b.overrides_for(one, "sac_lag_rf", 0, resume=False) and b.run_tag(one) != "e2"
+    with pytest.raises(SystemExit):
+        b.parse(["--sac-envs", "0"])
