@@ -33,7 +33,7 @@ from torchrl_safe.training.guard import FiniteGuard, check_values
 
 @dataclass
 class CEMTrainer:
-    """Run Algorithm 7 for ``loss`` (a :class:`CEMLoss`, or :class:`MEPOLLoss` for MEPOL).
+    r"""Run Algorithm 7 for ``loss`` (a :class:`CEMLoss`, or :class:`MEPOLLoss` for MEPOL).
 
     Args:
         env: a batched env with ``batch_size=[n_traj]`` (one trajectory per world per epoch).

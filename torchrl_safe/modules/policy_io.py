@@ -1,4 +1,4 @@
-"""Save and load trained policies in one self-describing file.
+r"""Save and load trained policies in one self-describing file.
 
 A policy file (``policy.pt``) holds the actor's weights and everything needed to build it
 again without the training config: its kind, input size, the ordered names of the

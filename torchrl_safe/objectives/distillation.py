@@ -116,8 +116,8 @@ class DistillationLoss(WCSACLoss):
         Attributes:
             guide_log_prob: :math:`\\log\\pi^\\diamond(a|\\Xi(s))` of the stored action.
             sample_weight: the importance ratio of eq 5.8 (``"importance_ratio"``).
-            proposal: the student's proposed action :math:`a^\circ` (``proposal_cost_weight > 0``).
-            proposal_cost: the guide's judgement :math:`Q^c_\diamond(\Xi(s), a^\circ)` of it (``"lookahead_cost"``).
+            proposal: the student's proposed action :math:`a^\\circ` (``proposal_cost_weight > 0``).
+            proposal_cost: the guide's judgement :math:`Q^c_\\diamond(\\Xi(s), a^\\circ)` of it (``"lookahead_cost"``).
             intervened: bool, the proposal was blocked.
         """
 

@@ -500,7 +500,7 @@ class VectorizedWCSAC(nn.Module):
         return {}
 
     def _cost_mean(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The cost critics' risk-neutral value :math:`\Gamma(s, a, 1)` ``[S, n, M]`` at ``action`` (expected and
+        r"""The cost critics' risk-neutral value :math:`\Gamma(s, a, 1)` ``[S, n, M]`` at ``action`` (expected and
         Gaussian critics: their mean), with gradients to the critics' parameters."""
         _check(self.critic_kind in ("expected", "gaussian"), "the cost mean at given actions needs an expected or "
                                                               "Gaussian cost critic.")
