@@ -55,8 +55,8 @@ def test_chunked_search_is_exact_and_batched():
     g = torch.Generator().manual_seed(1)
     x = torch.randn(3, 500, 2, generator=g)
     k = 5
-    full = knn_graph(x, k, max_chunk_elements=10**9)
-    chunked = knn_graph(x, k, max_chunk_elements=500 * 7)  # 7 rows at a time
+    full = knn_graph(x, k, max_chunk_elements=10**9, search="brute")
+    chunked = knn_graph(x, k, max_chunk_elements=500 * 7, search="brute")  # 7 rows at a time
     assert torch.equal(full.indices, chunked.indices)
     assert torch.allclose(full.kth_distance, chunked.kth_distance)
     d = torch.cdist(x, x)
@@ -69,10 +69,36 @@ def test_chunked_search_is_exact_and_batched():
     assert torch.allclose(knn_entropy(chunked)[1], one)
 
 
-def test_duplicates_keep_self_first():
-    x = torch.zeros(10, 2)
-    g = knn_graph(x, 3)
+@pytest.mark.parametrize("search", ["brute", "kdtree"])
+def test_duplicates_keep_self_first(search):
+    x = torch.zeros(10, 2)  # more duplicates than k + 1: self may not be among the tree's first answers
+    g = knn_graph(x, 3, search=search)
     assert torch.equal(g.indices[:, 0], torch.arange(10))
+    assert (g.indices[:, 1:] != torch.arange(10)[:, None]).all() and (g.kth_distance == 0).all()
+    y = torch.cat([torch.rand(30, 2, generator=torch.Generator().manual_seed(5)), torch.zeros(4, 2)])
+    g = knn_graph(y, 2, search=search)  # four duplicates among distinct points
+    assert torch.equal(g.indices[:, 0], torch.arange(34)) and (g.kth_distance[30:] == 0).all()
+
+
+def test_kdtree_search_equals_the_brute_force_search_and_is_the_default_up_to_4d(monkeypatch):
+    import torchrl_safe.estimators.knn as knn
+
+    g = torch.Generator().manual_seed(6)
+    for p, k in ((1, 3), (2, 50), (4, 4)):
+        x = torch.randn(2, 400, p, generator=g)
+        brute, tree = knn_graph(x, k, search="brute"), knn_graph(x, k, search="kdtree")
+        assert torch.equal(tree.indices, brute.indices)  # continuous data: no ties
+        torch.testing.assert_close(tree.kth_distance, brute.kth_distance, rtol=1e-5, atol=1e-6)
+        assert tree.kth_distance.dtype == x.dtype
+        torch.testing.assert_close(knn_entropy(tree), knn_entropy(brute))
+    calls = []
+    real = knn._kdtree_search
+    monkeypatch.setattr(knn, "_kdtree_search", lambda *a: calls.append(a[0].shape[-1]) or real(*a))
+    knn_graph(torch.rand(50, 4), 3)
+    knn_graph(torch.rand(50, 5), 3)
+    KNNEntropyEstimator(k=3).fit(torch.rand(50, 2))
+    KNNEntropyEstimator(k=3, search="brute").fit(torch.rand(50, 2))
+    assert calls == [4, 2]
 
 
 def test_kl_zero_on_policy_and_positive_after_change():
@@ -133,6 +159,10 @@ def test_bad_settings():
         knn_graph(torch.rand(10, 2), 10)
     with pytest.raises(ValueError, match="k=0"):
         KNNEntropyEstimator(k=0)
+    with pytest.raises(ValueError, match="search='ball'"):
+        knn_graph(torch.rand(10, 2), 3, search="ball")
+    with pytest.raises(ValueError, match="search='ball'"):
+        KNNEntropyEstimator(k=3, search="ball")
     g = knn_graph(torch.rand(10, 2), 3)
     with pytest.raises(ValueError, match="weights"):
         knn_kl(g, torch.full((9,), 1 / 9))

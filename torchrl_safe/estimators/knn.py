@@ -31,9 +31,18 @@ Kozachenko-Leonenko estimator :math:`\frac1N\sum_i \ln V_i + \ln N - \psi(k)` an
 :math:`\hat D_{KL} = 0`. Both are differentiable in :math:`\theta'` through the weights.
 
 All functions take leading batch dimensions (``[*B, N, p]`` particles), which are
-independent problems. The neighbour search is exact and chunked (``torch.cdist`` on blocks
-of rows, then ``topk``) so memory stays bounded: at most ``max_chunk_elements`` distances
-are held at once (32 MiB in float32 by default), whatever ``N``.
+independent problems. The neighbour search is exact either way (``search=``):
+
+* ``"brute"``: chunked ``torch.cdist`` on blocks of rows, then ``topk``, so memory stays bounded (at most
+  ``max_chunk_elements`` distances at once, 32 MiB in float32 by default, whatever ``N``); any device;
+* ``"kdtree"``: SciPy's ``cKDTree`` (CPU), :math:`O(N \log N)` instead of :math:`O(N^2)`: on this project's
+  2-core machine 24 000 particles in 2-D with k = 50 (BasicNav, Table 6.1) took 0.5 s against 15.5 s brute force,
+  but at p = 8 it took 7.6 s and at p = 36 157 s;
+* ``"auto"`` (default): the k-d tree for CPU particles of dimension ``p <= 4`` (MountainCar, CartPole, the
+  navigation envs' 2-D positions), brute force otherwise.
+
+Both give the same neighbours up to the order of equally distant ones (exact duplicates, e.g. a car parked at a
+wall), and the particle itself always comes first.
 """
 
 from __future__ import annotations
@@ -99,23 +108,36 @@ def ball_volume(radius: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.exp(dim * torch.log(r.clamp_min(0.0)) + log_unit)
 
 
+SEARCHES = ("auto", "brute", "kdtree")
+KDTREE_MAX_DIM = 4
+"""``search="auto"`` uses the k-d tree up to this particle dimension (see the module docstring)."""
+
+
 @torch.no_grad()
-def knn_graph(x: torch.Tensor, k: int, max_chunk_elements: int = 2**23) -> KNNGraph:
-    """Exact k-NN graph of particles ``x`` (``[*B, N, p]``), chunked to bound memory.
+def knn_graph(x: torch.Tensor, k: int, max_chunk_elements: int = 2**23, search: str = "auto") -> KNNGraph:
+    """Exact k-NN graph of particles ``x`` (``[*B, N, p]``).
 
     Args:
         x: the particles.
         k: neighbours per particle (``1 <= k < N``).
-        max_chunk_elements: the most pairwise distances held at once.
+        max_chunk_elements: the most pairwise distances held at once (brute force).
+        search: ``"auto"``, ``"brute"`` or ``"kdtree"`` (module docstring).
     """
     if x.ndim < 2:
         raise ValueError(f"particles of shape {tuple(x.shape)} are not allowed: expected [*B, N, p].")
     n, p = x.shape[-2], x.shape[-1]
     if not isinstance(k, int) or not 1 <= k < n:
         raise ValueError(f"k={k} is not allowed for N={n} particles: it must be an integer in [1, N).")
+    if search not in SEARCHES:
+        raise ValueError(f"search={search!r} is not allowed; allowed: {SEARCHES}.")
+    if search == "kdtree" and x.device.type != "cpu":
+        raise ValueError(f"search='kdtree' is not allowed for particles on {x.device}: the k-d tree runs on the CPU.")
+    x = x.detach()
+    if search == "kdtree" or (search == "auto" and p <= KDTREE_MAX_DIM and x.device.type == "cpu"):
+        indices, kth = _kdtree_search(x, k)
+        return KNNGraph(indices=indices, kth_distance=kth, volume=ball_volume(kth, p), k=k, dim=p)
     if max_chunk_elements < n:
         raise ValueError(f"max_chunk_elements={max_chunk_elements} is not allowed: it must be >= N={n}.")
-    x = x.detach()
     rows = max(1, max_chunk_elements // n)
     idx_chunks, dist_chunks = [], []
     for start in range(0, n, rows):
@@ -130,6 +152,31 @@ def knn_graph(x: torch.Tensor, k: int, max_chunk_elements: int = 2**23) -> KNNGr
     indices = torch.cat(idx_chunks, dim=-2)
     kth = torch.cat(dist_chunks, dim=-1)
     return KNNGraph(indices=indices, kth_distance=kth, volume=ball_volume(kth, p), k=k, dim=p)
+
+
+def _kdtree_search(x: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(indices [*B, N, k + 1], kth distance [*B, N])`` from SciPy's k-d tree, one tree per batch element, with
+    the particle itself moved first where duplicates put another one there (as the brute-force search does)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    lead, n, p = x.shape[:-2], x.shape[-2], x.shape[-1]
+    points = x.reshape(-1, n, p).double().cpu().numpy()
+    own = np.arange(n)
+    idx_out = np.empty((points.shape[0], n, k + 1), dtype=np.int64)
+    dist_out = np.empty((points.shape[0], n, k + 1))
+    for b, pts in enumerate(points):
+        dist, idx = cKDTree(pts).query(pts, k=k + 1)
+        misplaced = np.nonzero(idx[:, 0] != own)[0]
+        for i in misplaced:  # only rows with exact duplicates: self first, then the others in the tree's order
+            keep = idx[i] != i
+            others, others_dist = idx[i][keep][:k], dist[i][keep][:k]
+            idx[i, 0], idx[i, 1:] = i, others
+            dist[i, 0], dist[i, 1:] = 0.0, others_dist
+        idx_out[b], dist_out[b] = idx, dist
+    indices = torch.from_numpy(idx_out).reshape(*lead, n, k + 1).to(x.device)
+    kth = torch.from_numpy(dist_out[..., k]).to(x.dtype).reshape(*lead, n).to(x.device)
+    return indices, kth
 
 
 def segment_cumsum(values: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
@@ -209,7 +256,8 @@ class KNNEntropyEstimator(nn.Module):
         k: neighbours per particle (Table 6.1: 50 for BasicNav, 4 elsewhere).
         eps: the :math:`\varepsilon` guarding the logs.
         features: which state features are particles (None: all; indices; a slice; a callable).
-        max_chunk_elements: memory bound of the neighbour search (distances held at once).
+        max_chunk_elements: memory bound of the brute-force neighbour search (distances held at once).
+        search: ``"auto"`` (a k-d tree up to 4-D particles on the CPU), ``"brute"`` or ``"kdtree"``.
 
     Usage, once per epoch::
 
@@ -220,7 +268,7 @@ class KNNEntropyEstimator(nn.Module):
     """
 
     def __init__(self, k: int = 4, eps: float = 1e-9, features: FeatureSelector = None,
-                 max_chunk_elements: int = 2**23):
+                 max_chunk_elements: int = 2**23, search: str = "auto"):
         super().__init__()
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k={k} is not allowed: it must be a positive integer.")
@@ -230,6 +278,9 @@ class KNNEntropyEstimator(nn.Module):
         self.eps = float(eps)
         self.features = features
         self.max_chunk_elements = int(max_chunk_elements)
+        if search not in SEARCHES:
+            raise ValueError(f"search={search!r} is not allowed; allowed: {SEARCHES}.")
+        self.search = search
 
     def fit(self, states: torch.Tensor, trajectory_dims: int = 1) -> KNNGraph:
         """Build the k-NN graph of ``states``.
@@ -243,7 +294,7 @@ class KNNEntropyEstimator(nn.Module):
             x = x.flatten(-3, -2)
         elif trajectory_dims != 1:
             raise ValueError(f"trajectory_dims={trajectory_dims} is not allowed: use 1 or 2.")
-        return knn_graph(x, self.k, self.max_chunk_elements)
+        return knn_graph(x, self.k, self.max_chunk_elements, self.search)
 
     def weights(self, log_ratio: torch.Tensor | None, is_init: torch.Tensor | None = None):
         return None if log_ratio is None else trajectory_importance_weights(log_ratio, is_init)
