@@ -150,7 +150,15 @@ def run_one(job) -> dict:
     final["settings"].update(epochs=plain["epochs"], num_trajectories=plain["num_trajectories"],
                              horizon=plain["horizon"])
     done.write_text(json.dumps(final))
+    commit(args, final)  # at once, so a benchmark cut off later (a session's end) keeps every finished run
     return final
+
+
+def commit(args, r: dict) -> None:
+    """Write a finished run's result to its committed path (``benchmarks/results/cem_<env>_runs/<tag>/``)."""
+    path = committed_path(args, r["algo"], r["seed"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(r))
 
 
 def _finite(xs):
@@ -229,9 +237,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     for r in results:  # the per-run results (history and final evaluation): what gets committed
-        path = committed_path(args, r["algo"], r["seed"])
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(r))
+        commit(args, r)
     report(args, results, None if args.report_only else time.perf_counter() - start)
 
 

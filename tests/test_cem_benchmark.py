@@ -68,3 +68,18 @@ def test_sac_baselines_collect_from_parallel_envs_at_the_same_env_steps(tmp_path
     assert "env.num_envs=1" in b.overrides_for(one, "sac_lag_rf", 0, resume=False) and b.run_tag(one) != "e2"
     with pytest.raises(SystemExit):
         b.parse(["--sac-envs", "0"])
+
+
+def test_a_finished_run_is_committed_as_soon_as_it_ends(tmp_path):
+    """run_one writes the committed copy itself (not only main at the end), so a benchmark stopped after some runs
+    keeps them; a second call reuses it without training."""
+    b = bench()
+    args = b.parse(["--env", "mountaincar", "--epochs", "1", "--policy-hidden", "8", "--final-trajectories", "2",
+                    "--results", str(tmp_path / "results")])
+    run_dir = tmp_path / "out" / "cem_seed0"
+    result = b.run_one((args, "cem", 0, str(run_dir)))
+    path = b.committed_path(args, "cem", 0)
+    assert path.exists() and json.loads(path.read_text())["history"] == result["history"]
+    assert len(result["history"]) == 1 and result["launch"] == b.launch_of(args, "cem", 0)
+    (run_dir / "result.json").unlink()
+    assert b.run_one((args, "cem", 0, str(run_dir))) == json.loads(path.read_text())
