@@ -36,8 +36,8 @@ independent problems. The neighbour search is exact either way (``search=``):
 * ``"brute"``: chunked ``torch.cdist`` on blocks of rows, then ``topk``, so memory stays bounded (at most
   ``max_chunk_elements`` distances at once, 32 MiB in float32 by default, whatever ``N``); any device;
 * ``"kdtree"``: SciPy's ``cKDTree`` (CPU), :math:`O(N \log N)` instead of :math:`O(N^2)`: on this project's
-  2-core machine 24 000 particles in 2-D with k = 50 (BasicNav, Table 6.1) took 0.5 s against 15.5 s brute force,
-  but at p = 8 it took 7.6 s and at p = 36 157 s;
+  2-core machine (beside two running benchmarks) 24 000 particles in 2-D with k = 50 (BasicNav, Table 6.1) took
+  0.5 s against 15.5 s brute force, but at p = 8 it took 7.6 s and at p = 36 157 s;
 * ``"auto"`` (default): the k-d tree for CPU particles of dimension ``p <= 4`` (MountainCar, CartPole, the
   navigation envs' 2-D positions), brute force otherwise.
 
