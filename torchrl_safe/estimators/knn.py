@@ -164,18 +164,17 @@ def _kdtree_search(x: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]
     points = x.reshape(-1, n, p).double().cpu().numpy()
     own = np.arange(n)
     idx_out = np.empty((points.shape[0], n, k + 1), dtype=np.int64)
-    dist_out = np.empty((points.shape[0], n, k + 1))
+    kth_out = np.empty((points.shape[0], n))
     for b, pts in enumerate(points):
         dist, idx = cKDTree(pts).query(pts, k=k + 1)
         misplaced = np.nonzero(idx[:, 0] != own)[0]
         for i in misplaced:  # only rows with exact duplicates: self first, then the others in the tree's order
             keep = idx[i] != i
-            others, others_dist = idx[i][keep][:k], dist[i][keep][:k]
-            idx[i, 0], idx[i, 1:] = i, others
-            dist[i, 0], dist[i, 1:] = 0.0, others_dist
-        idx_out[b], dist_out[b] = idx, dist
+            idx[i, 0], idx[i, 1:] = i, idx[i][keep][:k]
+            dist[i, k] = dist[i][keep][k - 1]
+        idx_out[b], kth_out[b] = idx, dist[:, k]
     indices = torch.from_numpy(idx_out).reshape(*lead, n, k + 1).to(x.device)
-    kth = torch.from_numpy(dist_out[..., k]).to(x.dtype).reshape(*lead, n).to(x.device)
+    kth = torch.from_numpy(kth_out).reshape(*lead, n).to(device=x.device, dtype=x.dtype)
     return indices, kth
 
 

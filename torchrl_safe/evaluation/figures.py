@@ -6,13 +6,9 @@ import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
-import matplotlib
+import torch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-
-from torchrl_safe.evaluation.metrics import empirical_cvar  # noqa: E402
+from torchrl_safe.evaluation.metrics import empirical_cvar
 
 
 def plot_cost_distribution(
@@ -44,6 +40,11 @@ def plot_cost_distribution(
         raise ValueError(
             f"cost_limit has {limits.numel()} entries for {m} constraint(s): give one or one per constraint."
         )
+    import matplotlib  # here, not at import: pyplot costs every recipe's start-up ~1 s
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(m, 2, figsize=(10, 3.6 * m), squeeze=False)
     for j in range(m):
         ax_h, ax_c = axes[j]
