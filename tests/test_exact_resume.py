@@ -10,6 +10,7 @@ numpy generators must all be restored.
 """
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -92,9 +93,12 @@ def test_sagui_guide_sigkill_resume_keeps_the_same_checks_and_guide(tmp_path):
     # checkpoint at 100 does not cover), the resumed run redoes it and picks the same guide
     args = [*OFF_POLICY, "env=sagui_static", "stage=guide", "guide_training.auxiliary_reward=none",
             "guide_training.total_frames=300", "guide_training.epoch_frames=50", "guide_training.eval_episodes=2",
-            "guide_training.cost_limit=1000"]
+            "guide_training.cost_limit=1000",
+            "guide_training.certify_episodes=2"]
     a, b = _kill_then_resume("sagui.py", args, tmp_path, kill_at=150, sub="guide")
     assert (a / "selection.json").read_bytes() == (b / "selection.json").read_bytes()
+    rows = json.loads((b / "selection.json").read_text())["rows"]
+    assert [r["certified_episodes"] for r in rows if "certified_episodes" in r] == [2]  # the chosen guide's
     assert (a / "progress.csv").read_bytes() == (b / "progress.csv").read_bytes()
     sa, sb = (torch.load(run / "policy.pt", weights_only=True) for run in (a, b))
     assert sa["metadata"] == sb["metadata"]

@@ -71,7 +71,8 @@ def test_sagui_student_stops_at_the_first_nan_update(tmp_path, monkeypatch):
              "schedule.updates_per_batch=2", "schedule.batch_size=16", "schedule.update_after=100",
              "schedule.init_random_frames=100", "schedule.checkpoint_every=100", "network.hidden_sizes=[8]",
              "env.eval_num_envs=2", "guide_training.auxiliary_reward=none", "guide_training.total_frames=200",
-             "guide_training.epoch_frames=100", "guide_training.cost_limit=1000", "guide_training.eval_episodes=2", "total_frames=400", "epoch_frames=200", "test_episodes=0",
+             "guide_training.epoch_frames=100", "guide_training.cost_limit=1000", "guide_training.eval_episodes=2",
+             "guide_training.certify_episodes=2", "total_frames=400", "epoch_frames=200", "test_episodes=0",
              "eval_episodes=2", "sampling=student_only", "reg=none",
              "guide_check=false"]  # the injection counts the student's env steps (a guide check would step first)
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
