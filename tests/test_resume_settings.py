@@ -31,20 +31,41 @@ def _snapshot(run_dir):
             if p.is_file() and p.suffix != ".log"}
 
 
-@pytest.mark.parametrize("changes, named", [
+CHANGES = [
     (["alpha=0.5"], ["alpha: 1.0 -> 0.5"]),
     (["cost_limit=10"], ["cost_limit: null -> 10"]),
     (["critic=iqn"], ['critic.name: "expected" -> "iqn"', "critic.safety_lr_multiplier: 50.0 -> 20.0"]),
     (["algo.lr=0.003", "seed=1"], ["algo.lr: 0.001 -> 0.003", "seed: 0 -> 1"]),
     (["env.overrides.n_missions=50"], ["env.overrides.n_missions: (absent) -> 50"]),
-])
-def test_resume_with_changed_settings_is_refused_and_leaves_the_run_as_it_was(finished_run, changes, named):
+]
+
+
+def _wcsac_cfg(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        return compose("wcsac", overrides=[*TINY, *overrides])
+
+
+@pytest.mark.parametrize("changes, named", CHANGES)
+def test_each_changed_setting_is_named_and_refused(finished_run, changes, named):
+    """Each change alone (in-process: the check the recipe runs before any work; the CLI path is the next test)."""
     before = _snapshot(finished_run)
-    proc = _wcsac(finished_run, "resume=true", *changes)
+    with pytest.raises(ResumeError, match="resume=true with settings that differ from the run") as refused:
+        check_run_settings(_wcsac_cfg("resume=true", *changes), "wcsac", finished_run,
+                           checkpoints=[finished_run / "checkpoint.pt"])
+    for text in named:
+        assert text in str(refused.value)
+    assert _snapshot(finished_run) == before
+
+
+def test_resume_with_changed_settings_is_refused_and_leaves_the_run_as_it_was(finished_run):
+    before = _snapshot(finished_run)
+    proc = _wcsac(finished_run, "resume=true", *(c for changes, _ in CHANGES for c in changes))
     out = proc.stdout + proc.stderr
     assert proc.returncode == 1, out[-3000:]
     assert "resume=true with settings that differ from the run" in out
-    for text in named:
+    for text in (t for _, named in CHANGES for t in named):
         assert text in out, out[-3000:]
     assert "Traceback" not in out and "state_dict" not in out
     # .hydra/config.yaml was rewritten by Hydra at launch and put back; nothing else changed
