@@ -64,7 +64,8 @@ def test_table_3_1_end_to_end_and_resume(tmp_path):
     sac_lag = sweep / "sac_lag" / "seed0"
     (sac_lag / "eval.json").unlink()
     mtime = (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns
-    run = subprocess.run(cmd + ["rows=[sac,sac_lag]"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    run = subprocess.run(cmd + ["rows=[sac,sac_lag]", "n_jobs=1"], capture_output=True, text=True, timeout=300,
+                         cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert "[sac seed 0] finished before (eval.json): skipped" in run.stdout
     assert "[sac_lag seed 0] resuming" in run.stdout and "resume=true" in run.stdout
@@ -72,11 +73,12 @@ def test_table_3_1_end_to_end_and_resume(tmp_path):
     assert (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns == mtime
     assert [a["resumed"] for a in json.loads((sac_lag / "timing.json").read_text())] == [False, True]
 
-    # A finished run counts only for the budget it was run at: the same sweep at another budget is refused up front.
-    run = subprocess.run(cmd + ["scales.test.frames=200", "aggregate_only=true"], capture_output=True, text=True,
-                         timeout=300, cwd=ROOT)
-    assert run.returncode != 0 and "Refused: 5 finished run(s)" in run.stderr, run.stderr[-3000:]  # the off-policy rows
-    assert "sac/seed0: ran with total_frames=150; this command has total_frames=200" in run.stderr
+    # A finished run counts only for the budget it was run at: the same sweep at another budget is refused up front
+    # (the check main() runs before it launches anything; in-process here).
+    other = _cfg(table="3.1", scale="test", sweep_dir=str(sweep), **{"scales.test.frames": 200})
+    stale = pt.stale_runs(other, *pt.validate_config(other), sweep)
+    assert len(stale) == 5  # the off-policy rows
+    assert "sac/seed0: ran with total_frames=150; this command has total_frames=200" in stale
 
 
 def test_run_commands_follow_the_table_and_scale():
