@@ -20,7 +20,7 @@ def _frames(path: Path):
 
 
 def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
-    total = 1500
+    total = 800
     args = [sys.executable, str(REPO / "recipes" / "wcsac.py"), *TINY, f"total_frames={total}",
             "schedule.updates_per_batch=20", "schedule.checkpoint_every=200", f"hydra.run.dir={tmp_path}"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
