@@ -72,18 +72,52 @@ def test_resume_with_changed_settings_is_refused_and_leaves_the_run_as_it_was(fi
     assert _snapshot(finished_run) == before
 
 
+NEW_SETTING = "critic.safety_lr_multiplier"  # a setting TINY does not name
+
+
+def _forget(run_dir, key):
+    path = run_dir / "settings.json"
+    stored = json.loads(path.read_text())
+    del stored["settings"][key]
+    path.write_text(json.dumps(stored))
+
+
+def test_a_setting_added_since_the_run_started_is_accepted_only_at_its_default(finished_run, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "copy"
+    shutil.copytree(finished_run, run_dir)
+    _forget(run_dir, NEW_SETTING)
+    resumed, ckpt = _wcsac_cfg("resume=true"), [run_dir / "checkpoint.pt"]
+    # set on this launch's command line: a change like any other, refused (the run dir is left as it was)
+    before = _snapshot(run_dir)
+    for overrides in (["resume=true", f"{NEW_SETTING}=50.0"], ["resume=true", "critic=expected"], None):
+        with pytest.raises(ResumeError, match=rf"{NEW_SETTING}: \(absent\) -> 50.0"):
+            check_run_settings(resumed, "wcsac", run_dir, checkpoints=ckpt, launch_overrides=overrides)
+    assert _snapshot(run_dir) == before
+    # not named by the launch: its config-file default, accepted and recorded
+    assert check_run_settings(resumed, "wcsac", run_dir, checkpoints=ckpt, launch_overrides=["resume=true"]) \
+        == {NEW_SETTING: ("(absent)", 50.0)}
+    stored = json.loads((run_dir / "settings.json").read_text())
+    assert stored["settings"][NEW_SETTING] == 50.0 and stored["history"][-1]["added"] == {NEW_SETTING: 50.0}
+
+
 def test_resume_with_allow_listed_changes_is_accepted_and_recorded(finished_run, tmp_path):
     import shutil
 
     run_dir = tmp_path / "copy"
     shutil.copytree(finished_run, run_dir)
+    _forget(run_dir, NEW_SETTING)  # as if this library version had added the setting after the run started
     proc = _wcsac(run_dir, "resume=true", "total_frames=400", "eval_episodes=10", "threads=2")
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-3000:]
     assert "resume: changed eval_episodes: 20 -> 10; threads: 1 -> 2; total_frames: 300 -> 400" in out
+    assert f"resume: settings added since the run started, at their defaults (which keep the earlier behaviour): " \
+           f"{NEW_SETTING}=50.0" in out
     settings = json.loads((run_dir / "settings.json").read_text())
     assert settings["history"][-1]["changed"] == {"eval_episodes": [20, 10], "threads": [1, 2],
                                                   "total_frames": [300, 400]}
+    assert settings["history"][-1]["added"] == {NEW_SETTING: 50.0} and settings["settings"][NEW_SETTING] == 50.0
     assert settings["settings"]["total_frames"] == 400
     assert "total_frames: 400" in (run_dir / ".hydra" / "config.yaml").read_text()
     assert json.loads((run_dir / "eval.json").read_text())["episodes"] == 10

@@ -13,6 +13,12 @@ At a fresh start, :func:`check_run_settings` writes ``settings.json`` in the run
   key with both values. Hydra rewrites ``.hydra/config.yaml`` (and ``overrides.yaml``,
   ``hydra.yaml``) at every launch, before the recipe runs: a refused resume puts back the texts of
   the last accepted launch, so the directory still describes the run it holds;
+* accepts a setting the run's record does not have (one this library version added after the run
+  started) when this launch does not set it: it then has its config-file default, and a setting
+  is only ever added with a default that keeps the code's earlier behaviour (the rule for adding
+  one). It is printed and recorded in the ``history`` as ``added``. A setting this launch names
+  on the command line, or any addition when the launch's overrides are unknown (a call outside
+  Hydra without ``launch_overrides``), is refused like any other change;
 * is accepted otherwise; changed allow-listed keys are printed and appended to
   ``settings.json``'s ``history`` (with the checkpoint's files left as they are, and
   ``.hydra/config.yaml`` holding the settings the rest of the run uses).
@@ -99,6 +105,20 @@ def _write_json(path: Path, payload: dict) -> None:
     atomic_write_text(path, json.dumps(payload, indent=1))
 
 
+def _launch_overrides() -> list[str] | None:
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    return list(HydraConfig.get().overrides.task)
+
+
+def _names(override: str, key: str) -> bool:
+    """Whether a command-line override (``a.b=1``, ``+a.b=1``, ``~a``, a group choice ``a=x``) sets ``key``."""
+    name = override.split("=", 1)[0].lstrip("+~")
+    return key == name or key.startswith(name + ".")
+
+
 def _hydra_dir() -> Path | None:
     from hydra.core.hydra_config import HydraConfig
 
@@ -153,7 +173,7 @@ def _fmt(value) -> str:
 
 
 def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (), hydra_dir=None,
-                       log=print) -> dict | None:
+                       log=print, launch_overrides: Iterable[str] | None = None) -> dict | None:
     """Record (fresh start) or compare (``cfg.resume``) the run's settings; raises :class:`ResumeError`.
 
     Args:
@@ -162,6 +182,8 @@ def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (
         run_dir: the run directory (default: Hydra's output directory).
         checkpoints: the checkpoint files a resume may continue from (at least one must exist).
         hydra_dir: where Hydra saved this launch's ``config.yaml`` (default: the running app's).
+        launch_overrides: this launch's command-line overrides (default: the running Hydra app's; None outside
+            Hydra), which tell a setting added since the run started, at its default, from one set now.
 
     Returns the accepted changes ``{key: (old, new)}`` of a resume, else None.
     """
@@ -210,6 +232,12 @@ def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (
         )
     refused, accepted = changed_settings(old, settings, allowed_changes(recipe, old))
     accepted.pop("resume", None)
+    overrides = list(launch_overrides) if launch_overrides is not None else _launch_overrides()
+    added = {} if overrides is None else {
+        k: b for k, (a, b) in refused.items()
+        if a == "(absent)" and b != "(absent)" and not any(_names(o, k) for o in overrides)}
+    for k in added:
+        refused.pop(k)
     if refused:
         restore_hydra_files(run_dir, hydra_dir)  # Hydra already wrote this launch's files: put back the run's
         lines = "; ".join(f"{k}: {_fmt(a)} -> {_fmt(b)}" for k, (a, b) in refused.items())
@@ -220,9 +248,14 @@ def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (
         )
     if accepted:
         log("resume: changed " + "; ".join(f"{k}: {_fmt(a)} -> {_fmt(b)}" for k, (a, b) in accepted.items()))
+    if added:
+        log("resume: settings added since the run started, at their defaults (which keep the earlier behaviour): "
+            + "; ".join(f"{k}={_fmt(v)}" for k, v in added.items()))
     stored["settings"] = settings
     stored["hydra_files"] = texts or stored.get("hydra_files", {})
-    stored.setdefault("history", []).append(
-        {"resumed": now, "changed": {k: [a, b] for k, (a, b) in accepted.items()}})
+    entry = {"resumed": now, "changed": {k: [a, b] for k, (a, b) in accepted.items()}}
+    if added:
+        entry["added"] = added
+    stored.setdefault("history", []).append(entry)
     _write_json(path, stored)
-    return accepted
+    return {**accepted, **{k: ("(absent)", v) for k, v in added.items()}}
