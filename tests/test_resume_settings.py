@@ -91,13 +91,14 @@ def test_a_setting_added_since_the_run_started_is_accepted_only_at_its_default(f
     resumed, ckpt = _wcsac_cfg("resume=true"), [run_dir / "checkpoint.pt"]
     # set on this launch's command line: a change like any other, refused (the run dir is left as it was)
     before = _snapshot(run_dir)
-    for overrides in (["resume=true", f"{NEW_SETTING}=50.0"], ["resume=true", "critic=expected"], None):
+    for overrides in (["resume=true", f"{NEW_SETTING}=50.0"], ["resume=true", "critic={safety_lr_multiplier: 50.0}"],
+                      ["resume=true", "~critic"], None):  # None: the launch's overrides are unknown
         with pytest.raises(ResumeError, match=rf"{NEW_SETTING}: \(absent\) -> 50.0"):
             check_run_settings(resumed, "wcsac", run_dir, checkpoints=ckpt, launch_overrides=overrides)
     assert _snapshot(run_dir) == before
-    # not named by the launch: its config-file default, accepted and recorded
-    assert check_run_settings(resumed, "wcsac", run_dir, checkpoints=ckpt, launch_overrides=["resume=true"]) \
-        == {NEW_SETTING: ("(absent)", 50.0)}
+    # not named by the launch (choosing its config group is not naming it): its config-file default, accepted
+    assert check_run_settings(resumed, "wcsac", run_dir, checkpoints=ckpt,
+                              launch_overrides=["resume=true", "critic=expected"]) == {NEW_SETTING: ("(absent)", 50.0)}
     stored = json.loads((run_dir / "settings.json").read_text())
     assert stored["settings"][NEW_SETTING] == 50.0 and stored["history"][-1]["added"] == {NEW_SETTING: 50.0}
 

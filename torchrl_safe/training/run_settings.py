@@ -14,7 +14,8 @@ At a fresh start, :func:`check_run_settings` writes ``settings.json`` in the run
   ``hydra.yaml``) at every launch, before the recipe runs: a refused resume puts back the texts of
   the last accepted launch, so the directory still describes the run it holds;
 * accepts a setting the run's record does not have (one this library version added after the run
-  started) when this launch does not set it: it then has its config-file default, and a setting
+  started) when this launch does not set it (choosing its config group is not setting it): it then
+  has its config-file default, and a setting
   is only ever added with a default that keeps the code's earlier behaviour (the rule for adding
   one). It is printed and recorded in the ``history`` as ``added``. A setting this launch names
   on the command line, or any addition when the launch's overrides are unknown (a call outside
@@ -114,9 +115,14 @@ def _launch_overrides() -> list[str] | None:
 
 
 def _names(override: str, key: str) -> bool:
-    """Whether a command-line override (``a.b=1``, ``+a.b=1``, ``~a``, a group choice ``a=x``) sets ``key``."""
-    name = override.split("=", 1)[0].lstrip("+~")
-    return key == name or key.startswith(name + ".")
+    """Whether a command-line override sets ``key``: ``key=v``, ``+key=v``, ``~key``, or a whole node above it
+    (``a={...}``, ``a=null``, ``~a``). A config-group choice (``sampling=lookahead_switch``) does not: the group's
+    file gives the value, as it does for a launch that leaves the group at its default."""
+    name, _, value = override.partition("=")
+    deleted, name = name.startswith("~"), name.lstrip("+~")
+    if key == name:
+        return True
+    return key.startswith(name + ".") and (deleted or value.strip().startswith(("{", "null")))
 
 
 def _hydra_dir() -> Path | None:
