@@ -241,7 +241,7 @@ def check_run_settings(cfg, recipe: str, run_dir=None, checkpoints: Iterable = (
     overrides = list(launch_overrides) if launch_overrides is not None else _launch_overrides()
     added = {} if overrides is None else {
         k: b for k, (a, b) in refused.items()
-        if a == "(absent)" and b != "(absent)" and not any(_names(o, k) for o in overrides)}
+        if a == "(absent)" and not any(_names(o, k) for o in overrides)}
     for k in added:
         refused.pop(k)
     if refused:
