@@ -158,6 +158,12 @@ def measured_runs(results: Path) -> dict:
     return out
 
 
+def _shown(path: str) -> str:
+    """``path`` relative to the repository when it lies inside it."""
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--grid", type=int, default=800, help="cells per axis (a multiple of 40)")
@@ -202,7 +208,7 @@ def main(argv=None):
         bar = h_mepol - 0.1 * (h_mepol - h0)
         safe_max = uniform[0]
         lines += [
-            "", f"Measured ({args.runs}, H over the last 10 epochs, mean over seeds):",
+            "", f"Measured ({_shown(args.runs)}, H over the last 10 epochs, mean over seeds):",
             f"  MEPOL {h_mepol:.3f}: {uniform[None] - h_mepol:.3f} below a uniform visitation of its reachable set "
             f"({uniform[None]:.3f})",
             f"  CEM   {h_cem:.3f}: {safe_max - h_cem:.3f} below a uniform visitation of the safe reachable set "
