@@ -176,8 +176,10 @@ def main(argv=None):
     p.add_argument("--runs", default=str(ROOT / "benchmarks/results/cem_mountaincar_runs/e300"))
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)
-    if args.grid < 40 or args.refine < 1 or args.actions < 2 or args.k < 1 or args.draws < 1 or min(args.budgets) < 0:
-        p.error("--grid >= 40, --refine >= 1, --actions >= 2, --k >= 1, --draws >= 1 and --budgets >= 0 are required")
+    if args.grid < 40 or args.grid % 40:
+        p.error(f"--grid {args.grid} is not allowed: it must be a multiple of 40 (the coverage grid's bins)")
+    if args.refine < 1 or args.actions < 2 or args.k < 1 or args.draws < 1 or min(args.budgets) < 0:
+        p.error("--refine >= 1, --actions >= 2, --k >= 1, --draws >= 1 and --budgets >= 0 are required")
     torch.set_num_threads(1)
     env = ConstrainedMountainCarEnv(batch_size=[1])
     grid = Grid(env, args.grid)
