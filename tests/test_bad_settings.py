@@ -8,7 +8,6 @@ check that nothing was written. ``python tests/test_bad_settings.py`` prints the
 
 import importlib.util
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,6 +15,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.errors import HydraException
 from omegaconf import open_dict
+
+from tests import launch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -301,8 +302,8 @@ def test_env_overrides_need_no_plus_and_reach_the_env():
      "cost_limit=1e+39 is not allowed"),
 ])
 def test_recipe_exits_before_writing_anything(tmp_path, recipe_name, overrides, message):
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / recipe_name), *overrides, f"hydra.run.dir={tmp_path}"],
-                          capture_output=True, text=True, timeout=120)
+    proc = launch.run([sys.executable, ROOT / "recipes" / recipe_name, *overrides, f"hydra.run.dir={tmp_path}"],
+                      timeout=120)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 1 and message in out, out[-2000:]
     assert "Traceback" not in out

@@ -1,4 +1,3 @@
-import subprocess
 import sys
 from pathlib import Path
 
@@ -6,6 +5,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from torchrl_safe.training import ConfigError, validate_wcsac_config
+from tests import launch
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 REPO = Path(__file__).resolve().parents[1]
@@ -47,7 +47,7 @@ def test_bad_settings_are_named(overrides, message):
 
 
 def test_recipe_fails_before_training(tmp_path):
-    proc = subprocess.run(
+    proc = launch.run(
         [sys.executable, str(REPO / "recipes" / "wcsac.py"), "alpha=2", f"hydra.run.dir={tmp_path}"],
         capture_output=True, text=True, timeout=120,
     )

@@ -13,7 +13,6 @@ import csv
 import json
 import os
 import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from torchrl_safe.envs import make_env
 from torchrl_safe.modules import save_policy
 from torchrl_safe.training import build_actor
 from torchrl_safe.training.checkpoint import KILL_ENV, checkpoint_frames
+from tests import launch
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -38,8 +38,8 @@ def _run(script, args, kill_at=None):
     env = {k: v for k, v in os.environ.items() if k != KILL_ENV}
     if kill_at is not None:
         env[KILL_ENV] = str(kill_at)
-    return subprocess.run([sys.executable, str(REPO / "recipes" / script), *args], capture_output=True, text=True,
-                          timeout=300, env=env)
+    return launch.run([sys.executable, str(REPO / "recipes" / script), *args], capture_output=True, text=True,
+                      timeout=300, env=env)
 
 
 def _rows(path: Path):

@@ -3,13 +3,13 @@
 import csv
 import json
 import math
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from tests import launch
 from tests.conftest import TINY
 
 REPO = Path(__file__).resolve().parents[1]
@@ -22,7 +22,7 @@ def test_wcsac_recipe_trains_and_evaluates_two_constraints(tmp_path, critic):
     args = [sys.executable, str(REPO / "recipes" / "wcsac.py"), *TINY, "env=pointgoal2",
             "+env.overrides.cost_per_source=true", "+env.overrides.max_episode_steps=50", f"critic={critic}",
             "eval_episodes=6", "env.eval_num_envs=3", f"hydra.run.dir={run}"]
-    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    done = launch.run(args, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "2 constraints" in done.stdout and "constraint 1" in done.stdout
 
@@ -54,8 +54,8 @@ def test_wcsac_recipe_trains_and_evaluates_two_constraints(tmp_path, critic):
 
     if critic == "iqn":  # the stand-alone evaluation of the saved policy reports both constraints too
         out = tmp_path / "re_eval"
-        again = subprocess.run([sys.executable, str(REPO / "recipes" / "evaluate.py"), f"run_dir={run}",
+        again = launch.run([sys.executable, str(REPO / "recipes" / "evaluate.py"), f"run_dir={run}",
                                 "episodes=4", "num_envs=2", f"out_dir={out}"], capture_output=True, text=True,
-                               timeout=120)
+                           timeout=120)
         assert again.returncode == 0, again.stderr[-3000:]
         assert json.loads((out / "eval.json").read_text())["num_constraints"] == 2

@@ -17,6 +17,7 @@ from recipes.onpolicy import run, validate_onpolicy_config  # noqa: E402
 from torchrl_safe.modules import load_policy  # noqa: E402
 from torchrl_safe.training import ConfigError  # noqa: E402
 from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
+from tests import launch  # noqa: E402
 
 torch.set_num_threads(1)  # the CI machine has 2 shared cores
 
@@ -134,11 +135,9 @@ def test_ppo_lag_takes_two_constraints_and_cpo_refuses_them(tmp_path):
 
 
 def test_command_line_run(tmp_path):
-    import subprocess
-
     cmd = [sys.executable, str(ROOT / "recipes" / "onpolicy.py"), "algo=cpo", *SPY, *SMALL, "steps_per_epoch=600",
            "epochs=1", "logger.backend=none", f"hydra.run.dir={tmp_path / 'run'}"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    done = launch.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "expected cost EC" in done.stdout
     stored = json.loads((tmp_path / "run" / "settings.json").read_text())

@@ -14,6 +14,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import paper_tables as pt  # noqa: E402
 from torchrl_safe.training import ConfigError  # noqa: E402
+from tests import launch  # noqa: E402
 
 
 def _cfg(**changes):
@@ -36,7 +37,7 @@ def test_table_3_1_end_to_end_and_resume(tmp_path):
     sweep, report = tmp_path / "sweep", tmp_path / "report"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "table=3.1", "scale=test", "n_jobs=2",
            f"sweep_dir={sweep}", f"report_dir={report}"]
-    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    run = launch.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     md = (report / "table_3_1.md").read_text()
     assert "COMPLETE: 7 of 7 runs finished" in md
@@ -64,8 +65,8 @@ def test_table_3_1_end_to_end_and_resume(tmp_path):
     sac_lag = sweep / "sac_lag" / "seed0"
     (sac_lag / "eval.json").unlink()
     mtime = (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns
-    run = subprocess.run(cmd + ["rows=[sac,sac_lag]", "n_jobs=1"], capture_output=True, text=True, timeout=300,
-                         cwd=ROOT)
+    run = launch.run(cmd + ["rows=[sac,sac_lag]", "n_jobs=1"], capture_output=True, text=True, timeout=300,
+                     cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert "[sac seed 0] finished before (eval.json): skipped" in run.stdout
     assert "[sac_lag seed 0] resuming" in run.stdout and "resume=true" in run.stdout

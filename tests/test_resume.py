@@ -2,13 +2,13 @@ import csv
 import json
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import torch
 
+from tests import launch
 from tests.conftest import TINY
 
 REPO = Path(__file__).resolve().parents[1]
@@ -23,7 +23,7 @@ def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
     total = 800
     args = [sys.executable, str(REPO / "recipes" / "wcsac.py"), *TINY, f"total_frames={total}",
             "schedule.updates_per_batch=20", "schedule.checkpoint_every=200", f"hydra.run.dir={tmp_path}"]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = launch.start(args)
     ckpt = tmp_path / "checkpoint.pt"
     deadline = time.time() + 240
     progress = tmp_path / "progress.csv"
@@ -34,12 +34,12 @@ def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
             os.kill(proc.pid, signal.SIGKILL)
             break
         time.sleep(0.02)
-    assert proc.wait() == -signal.SIGKILL, "the run finished before it could be killed: " + proc.stderr.read()[-2000:]
+    assert proc.wait() == -signal.SIGKILL, "the run finished before it could be killed: " + proc.stderr[-2000:]
     killed_at = torch.load(ckpt, weights_only=True)["frames"]
     assert 0 < killed_at < total
     assert not (tmp_path / "eval.json").exists()
 
-    done = subprocess.run(args + ["resume=true"], capture_output=True, text=True, timeout=300)
+    done = launch.run(args + ["resume=true"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     state = torch.load(ckpt, weights_only=True)
     assert state["frames"] == total and state["resumes"] == 1
@@ -56,13 +56,13 @@ def test_sigkill_then_resume_continues_to_the_same_total(tmp_path):
     # Killed at whatever moment (possibly mid-checkpoint), the resumed run is the uninterrupted run.
     whole = tmp_path / "uninterrupted"
     args[-1] = f"hydra.run.dir={whole}"
-    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    done = launch.run(args, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert (whole / "progress.csv").read_bytes() == (tmp_path / "progress.csv").read_bytes()
     assert (whole / "eval.json").read_bytes() == (tmp_path / "eval.json").read_bytes()
 
 
 def test_resume_without_checkpoint_is_refused(tmp_path):
-    proc = subprocess.run([sys.executable, str(REPO / "recipes" / "wcsac.py"), *TINY, "resume=true",
+    proc = launch.run([sys.executable, str(REPO / "recipes" / "wcsac.py"), *TINY, "resume=true",
                            f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "no checkpoint" in proc.stderr + proc.stdout

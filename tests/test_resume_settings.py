@@ -1,12 +1,12 @@
 """A resume with settings that change the run is refused before any work (issue 11, item 3)."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from tests import launch
 from tests.conftest import TINY
 from torchrl_safe.training.run_settings import ResumeError, changed_settings, check_run_settings, flat_settings
 
@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _wcsac(run_dir, *overrides):
-    return subprocess.run([sys.executable, str(ROOT / "recipes" / "wcsac.py"), *TINY, *overrides,
+    return launch.run([sys.executable, str(ROOT / "recipes" / "wcsac.py"), *TINY, *overrides,
                            f"hydra.run.dir={run_dir}"], capture_output=True, text=True, timeout=300)
 
 
@@ -125,10 +125,10 @@ def test_resume_with_allow_listed_changes_is_accepted_and_recorded(finished_run,
 
 
 def test_sagui_resume_without_a_checkpoint_is_refused(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "sagui.py"), "env=spy_unimodal",
+    proc = launch.run([sys.executable, str(ROOT / "recipes" / "sagui.py"), "env=spy_unimodal",
                            "guide_training.env=spy_unimodal", "guide_training.auxiliary_reward=none", "resume=true",
                            f"hydra.run.dir={tmp_path}"],
-                          capture_output=True, text=True, timeout=120)
+                      capture_output=True, text=True, timeout=120)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 1
     assert (f"resume=true but there is no checkpoint at {tmp_path / 'guide' / 'checkpoint.pt'} or "

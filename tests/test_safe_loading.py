@@ -2,13 +2,13 @@
 they should be: crafted pickles never run, corrupt/truncated/foreign files give one clear message."""
 
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from tests import launch
 from tests.conftest import TINY
 from torchrl_safe.envs import make_env
 from torchrl_safe.io import FileFormatError, read_json
@@ -40,8 +40,8 @@ def _crafted(path: Path, marker: Path, like_policy: bool) -> Path:
 
 def _recipe(script, *args):
     env = {k: v for k, v in os.environ.items() if k != KILL_ENV}
-    return subprocess.run([sys.executable, str(REPO / "recipes" / script), *args], capture_output=True, text=True,
-                          timeout=300, env=env)
+    return launch.run([sys.executable, str(REPO / "recipes" / script), *args], capture_output=True, text=True,
+                      timeout=300, env=env)
 
 
 def test_crafted_policy_is_refused_by_evaluate_and_sagui(tmp_path):

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from tests import launch
 from tests.conftest import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -144,7 +145,6 @@ def test_a_guide_that_never_meets_its_limit_is_refused_with_its_cost(tmp_path):
 
 
 def test_student_stage_refuses_a_guide_unsafe_in_the_student_env(tmp_path):
-    import subprocess
     import sys
 
     recipe = load_recipe()
@@ -152,7 +152,7 @@ def test_student_stage_refuses_a_guide_unsafe_in_the_student_env(tmp_path):
     cmd = [sys.executable, str(ROOT / "recipes" / "sagui.py"), "stage=student", f"guide={tmp_path / 'guide'}",
            "env=spy_unimodal", "guide_training.env=spy_unimodal", *SMALL, "guide_training.cost_limit=0",
            f"hydra.run.dir={tmp_path / 'student_run'}"]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    out = launch.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode != 0
     assert "fails its safety check in the student env spy_unimodal" in out.stderr
     assert "above the guide's limit 0" in out.stderr
@@ -243,7 +243,6 @@ def test_lookahead_threshold_is_a_fraction_of_the_guides_d_bar_unless_set():
 def test_lookahead_switch_refuses_a_guide_without_cost_critic_before_checking_it(tmp_path):
     """A guide file without a cost critic (e.g. a student's or a hand-made policy.pt) cannot judge proposals: the
     look-ahead switch refuses it before any work, the guide's check episodes included."""
-    import subprocess
     import sys
 
     from torchrl_safe.modules import load_policy, save_policy
@@ -255,7 +254,7 @@ def test_lookahead_switch_refuses_a_guide_without_cost_critic_before_checking_it
     cmd = [sys.executable, str(ROOT / "recipes" / "sagui.py"), "stage=student", f"guide={tmp_path / 'plain.pt'}",
            "env=spy_unimodal", "guide_training.env=spy_unimodal", *SMALL, "guide_training.cost_limit=1000",
            "sampling=lookahead_switch", f"hydra.run.dir={tmp_path / 'run'}"]
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    out = launch.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode != 0
     assert "needs the guide's cost critic" in out.stderr
     assert "guide check in" not in out.stdout  # refused before the check's episodes

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
+
+from tests import launch
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = ["env=spy_unimodal", "guide_training.env=spy_unimodal", "guide_training.certify_episodes=4",
@@ -24,8 +25,8 @@ KILL = "TORCHRL_SAFE_TEST_SIGKILL_AT_FRAMES"
 
 
 def _run(args, expect=0, env=None):
-    out = subprocess.run([sys.executable, str(REPO / "recipes" / "sagui.py"), *SMALL, *args], capture_output=True,
-                         text=True, timeout=300, env={**os.environ, **(env or {})})
+    out = launch.run([sys.executable, str(REPO / "recipes" / "sagui.py"), *SMALL, *args], capture_output=True,
+                     text=True, timeout=300, env={**os.environ, **(env or {})})
     assert out.returncode == expect, (out.stdout[-2000:], out.stderr[-3000:])
     return out
 

@@ -6,7 +6,6 @@ import csv
 import json
 import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from tests import launch
 from tests.conftest import TINY
 from torchrl_safe.training.config import ConfigError
 from torchrl_safe.training.vectorized import run_configs, validate_seeds
@@ -23,8 +23,8 @@ RECIPE = [sys.executable, str(REPO / "recipes" / "wcsac.py"), "critic=iqn", *TIN
 
 
 def _run(args, env=None, expect=0):
-    out = subprocess.run(RECIPE + args, capture_output=True, text=True, timeout=300,
-                         env={**os.environ, **(env or {})})
+    out = launch.run(RECIPE + args, capture_output=True, text=True, timeout=300,
+                     env={**os.environ, **(env or {})})
     assert out.returncode == expect, out.stderr[-3000:]
     return out
 
@@ -140,8 +140,8 @@ def test_two_runs_killed_resumed_and_aggregated(tmp_path):
         assert resumed["expected_cost"] == pytest.approx(first[seed]["expected_cost"], rel=1e-5)
 
     # the per-run directories are a multirun's: aggregate groups them by alpha, without the seed
-    agg = subprocess.run([sys.executable, str(REPO / "recipes" / "aggregate.py"), f"sweep_dir={whole}"],
-                         capture_output=True, text=True, timeout=120)
+    agg = launch.run([sys.executable, str(REPO / "recipes" / "aggregate.py"), f"sweep_dir={whole}"],
+                     capture_output=True, text=True, timeout=120)
     assert agg.returncode == 0, agg.stderr[-3000:]
     summary = json.loads((whole / "summary.json").read_text())
     assert len(summary) == 2 and all(entry["runs"] == 1 for entry in summary.values())
