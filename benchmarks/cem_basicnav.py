@@ -57,6 +57,7 @@ sys.path.insert(0, str(ROOT))
 ALGOS = ("mepol", "cem", "sac_lag_rf", "sac_lag_ir")
 TEXT_EPOCHS = {"basicnav": 200, "mountaincar": 300, "cartpole": 300}
 N_TRAJ = 20
+CHECKPOINT_EPOCHS = 10  # SAC-Lag baselines: a checkpoint every 10 epochs (CEM and MEPOL: checkpoint_every=10)
 
 
 def overrides_for(args, algo: str, seed: int, resume: bool) -> list[str]:
@@ -76,8 +77,8 @@ def overrides_for(args, algo: str, seed: int, resume: bool) -> list[str]:
         out += [f"total_frames={epochs * N_TRAJ * T}", f"epochs={epochs * N_TRAJ}", f"env.num_envs={args.sac_envs}",
                 f"schedule.frames_per_batch={per_batch}",
                 f"schedule.updates_per_batch={max(1, per_batch // args.sac_update_ratio)}",
-                "schedule.init_random_frames=500", "schedule.update_after=500", "schedule.checkpoint_every=0",
-                f"algo.eval_every_epochs={N_TRAJ}"]
+                "schedule.init_random_frames=500", "schedule.update_after=500",
+                f"schedule.checkpoint_every={CHECKPOINT_EPOCHS * N_TRAJ * T}", f"algo.eval_every_epochs={N_TRAJ}"]
     return out
 
 
@@ -102,6 +103,15 @@ def launch_of(args, algo: str, seed: int) -> list[str]:
     return [o for o in overrides_for(args, algo, seed, resume=False) if not o.startswith("resume=")]
 
 
+def same_run(a: list[str], b: list[str]) -> bool:
+    """Whether two launches train the same run: equal but for the SAC-Lag checkpoint cadence, which only sets
+    where a killed run can resume from (resumes are exact; tests/test_exact_resume.py runs both cadences)."""
+    def strip(launch):
+        return [o for o in launch if not o.startswith("schedule.checkpoint_every=")]
+
+    return strip(a) == strip(b)
+
+
 def committed_result(args, algo: str, seed: int) -> dict | None:
     """The committed result of this run, if there is one; one launched with other arguments is refused."""
     path = committed_path(args, algo, seed)
@@ -109,7 +119,7 @@ def committed_result(args, algo: str, seed: int) -> dict | None:
         return None
     r = json.loads(path.read_text())
     launch = launch_of(args, algo, seed)
-    if r.get("launch", launch) != launch:
+    if not same_run(r.get("launch", launch), launch):
         raise SystemExit(f"{path} was launched with {r['launch']}, this run would be {launch}; "
                          "delete the file to rerun it")
     return r
@@ -132,7 +142,7 @@ def run_one(job) -> dict:
     torch.set_num_threads(1)
     from recipes.cem import resolve_config, run_exploration
 
-    resume = (run_dir / "checkpoint.pt").exists() and algo in ("cem", "mepol")
+    resume = (run_dir / "checkpoint.pt").exists()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="cem", overrides=overrides_for(args, algo, seed, resume))
     plain = resolve_config(cfg)

@@ -382,13 +382,11 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
           f"(per-step discounted d̄={d_bar:.4f}); run dir {run_dir}")
     eval_seed = EvalSeed(cfg["seed"] + 20_000)
 
-    history = []
-
     def evaluate(_episodes):
         eval_seed.value += 1
         out = evaluate_exploration(cfg, raw_input_actor(actor, build_tanh_normal_actor, actor_net, norm),
                                    eval_seed.value)
-        history.append({"frames": trainer.frames, **out})
+        eval_seed.history.append({"frames": trainer.frames, **out})
         return out
 
     trainer = OffPolicyTrainer(
@@ -401,7 +399,7 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
         evaluate=evaluate, eval_episodes=cfg["num_trajectories"], extra_state={"eval_seed": eval_seed},
     )
     trainer.train(resume=cfg["resume"])
-    (run_dir / "history.json").write_text(json.dumps(history))  # the periodic evaluations (this process's)
+    (run_dir / "history.json").write_text(json.dumps(eval_seed.history))  # every periodic evaluation, resumes included
     save_policy(run_dir / "policy.pt", raw_input_actor(actor, build_tanh_normal_actor, actor_net, norm), "tanh_normal",
                 actor_net, observation_keys=observation_keys(env),
                 env=cfg["env"]["name"], overrides=cfg["env"].get("overrides", {}), algo=algo["name"],
@@ -410,16 +408,26 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
 
 
 class EvalSeed:
-    """The seed of the next periodic evaluation env (checkpointed, so a resumed run draws the same ones)."""
+    """The periodic evaluations of a SAC-Lag run: the seed of the next one's env and the rows of those done.
+
+    Checkpointed, so a resumed run draws the same evaluation envs and its ``history.json`` holds every
+    evaluation since frame 0, not only those of the last process.
+    """
 
     def __init__(self, value: int):
-        self.value = int(value)
+        self.start = self.value = int(value)
+        self.history: list[dict] = []
 
     def state_dict(self) -> dict:
-        return {"value": self.value}
+        return {"value": self.value, "history": json.dumps(self.history)}
 
     def load_state_dict(self, state: dict) -> None:
         self.value = int(state["value"])
+        self.history = json.loads(state.get("history", "[]"))
+        if len(self.history) != self.value - self.start:
+            raise SystemExit(f"Refused: the checkpoint holds {len(self.history)} of the run's "
+                             f"{self.value - self.start} periodic evaluations (written before they were "
+                             "checkpointed); its history.json would be incomplete. Rerun without resume=true.")
 
 
 def run_exploration(cfg: dict, run_dir) -> dict:

@@ -38,6 +38,16 @@ def test_committed_run_is_reused_and_a_different_launch_refused(tmp_path):
     path.write_text(json.dumps(dict(kept, launch=kept["launch"][:-1] + ["checkpoint_every=3"])))
     with pytest.raises(SystemExit, match="delete the file to rerun it"):
         b.committed_result(args, "cem", 0)
+    # a SAC-Lag run committed with another checkpoint cadence is the same run (tests/test_exact_resume.py)
+    sac = b.launch_of(args, "sac_lag_rf", 0)
+    assert sum(o.startswith("schedule.checkpoint_every=") for o in sac) == 1
+    path = b.committed_path(args, "sac_lag_rf", 0)
+    older = [o if not o.startswith("schedule.checkpoint_every=") else "schedule.checkpoint_every=0" for o in sac]
+    path.write_text(json.dumps({"algo": "sac_lag_rf", "seed": 0, "launch": older}))
+    assert b.committed_result(args, "sac_lag_rf", 0)["launch"] == older
+    path.write_text(json.dumps({"algo": "sac_lag_rf", "seed": 0, "launch": older + ["algo.lr=0.1"]}))
+    with pytest.raises(SystemExit, match="delete the file to rerun it"):
+        b.committed_result(args, "sac_lag_rf", 0)
 
 
 def test_report_only_tabulates_the_committed_runs_when_out_is_gone(tmp_path, capsys):

@@ -117,3 +117,23 @@ def test_cem_sigkill_resume_is_bit_identical(tmp_path):
 
     assert values(a) == values(b) and len(values(b)) == 4
     assert (a / "final.json").read_bytes() == (b / "final.json").read_bytes()
+
+
+CEM_SAC_LAG = ["env=basicnav", "algo=sac_lag_ir", "epochs=4", "horizon=50", "num_trajectories=2",
+               "algo.eval_every_epochs=1", "network.hidden_sizes=[8]", "schedule.frames_per_batch=50",
+               "schedule.updates_per_batch=2", "schedule.batch_size=16", "schedule.init_random_frames=50",
+               "schedule.update_after=50", "algo.intrinsic_k=3"]
+
+
+def test_cem_sac_lag_sigkill_resume_keeps_every_evaluation(tmp_path):
+    # an evaluation every 50-frame epoch, a checkpoint every 100 frames: killed after the evaluation at 150
+    a, b = _kill_then_resume("cem.py", [*CEM_SAC_LAG, "schedule.checkpoint_every=100"], tmp_path, kill_at=150)
+    history = [json.loads((run / "history.json").read_text()) for run in (a, b)]
+    assert [h["frames"] for h in history[1]] == [50, 100, 150, 200]  # the evaluations before the kill too
+    assert history[0] == history[1]
+    assert (a / "final.json").read_bytes() == (b / "final.json").read_bytes()
+    # the checkpoint cadence changes nothing else (benchmarks/cem_basicnav.py does not count it as a new launch)
+    once = _run("cem.py", [*CEM_SAC_LAG, "schedule.checkpoint_every=0", f"hydra.run.dir={tmp_path / 'c'}"])
+    assert once.returncode == 0, once.stderr[-3000:]
+    assert json.loads((tmp_path / "c" / "history.json").read_text()) == history[0]
+    assert (tmp_path / "c" / "final.json").read_bytes() == (a / "final.json").read_bytes()
