@@ -12,7 +12,9 @@ before.
 What a fork does not redo is the import: settings read while importing (``RL_WARNINGS``, ``OMP_NUM_THREADS``,
 ``PYTHONPATH`` beyond the path itself) keep the test process's values. A command whose environment changes one
 of those, any other command, and every command when ``TORCHRL_SAFE_TEST_SUBPROCESS=1`` is set, runs as a real
-subprocess. ``tests/test_launch.py`` checks that a forked run and a real subprocess produce the same files.
+subprocess. The child ends with ``os._exit`` once the script returns: it flushes its streams and logging, but
+runs no ``atexit`` handler (those of the test process are not its own). ``tests/test_launch.py`` checks that a
+forked run and a real subprocess produce the same files.
 """
 
 from __future__ import annotations
@@ -36,15 +38,20 @@ IMPORT_TIME_VARS = ("RL_WARNINGS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "PYTHON
                     "PYTORCH_JIT", "TORCH_LOGS")
 
 
-def forkable(cmd, env=None) -> bool:
+def _script(cmd, cwd=None) -> Path | None:
+    """The script ``python <script> ...`` runs (a relative path read from ``cwd``), or None for another command."""
+    cmd = [str(c) for c in cmd]
+    if len(cmd) < 2 or cmd[0] != sys.executable or not cmd[1].endswith(".py"):
+        return None
+    return (Path(cwd or os.getcwd()) / cmd[1]).resolve()
+
+
+def forkable(cmd, env=None, cwd=None) -> bool:
     """Whether ``cmd`` can be forked: ``python <script of this checkout> ...`` with no import-time setting changed."""
     if os.environ.get(FORCE_SUBPROCESS) == "1" or not hasattr(os, "fork"):
         return False
-    cmd = [str(c) for c in cmd]
-    if len(cmd) < 2 or cmd[0] != sys.executable or not cmd[1].endswith(".py"):
-        return False
-    script = Path(cmd[1]).resolve()
-    if REPO not in script.parents or not script.is_file():
+    script = _script(cmd, cwd)
+    if script is None or REPO not in script.parents or not script.is_file():
         return False
     if env is not None:
         for key in IMPORT_TIME_VARS:
@@ -75,7 +82,7 @@ def _child(cmd, cwd, env, out_fd: int, err_fd: int) -> None:
         if env is not None:
             os.environ.clear()
             os.environ.update(env)
-        script = str(Path(cmd[1]).resolve())
+        script = str(_script(cmd))  # relative to cwd, which the child is in now
         extra = [p for p in (env or os.environ).get("PYTHONPATH", "").split(os.pathsep) if p]
         sys.path[:] = [os.path.dirname(script), *extra, *(p for p in sys.path[1:] if p not in extra)]
         sys.argv = [cmd[1], *cmd[2:]]
@@ -188,12 +195,12 @@ class _Subprocess:
 def start(cmd, cwd=None, env=None):
     """Start ``cmd`` in the background, forked when :func:`forkable`: ``pid``, ``poll()``, ``wait()``, ``kill()``,
     and ``stdout`` / ``stderr`` (text, read when asked)."""
-    return Forked(cmd, cwd=cwd, env=env) if forkable(cmd, env) else _Subprocess(cmd, cwd=cwd, env=env)
+    return Forked(cmd, cwd=cwd, env=env) if forkable(cmd, env, cwd) else _Subprocess(cmd, cwd=cwd, env=env)
 
 
 def run(cmd, *, capture_output=True, text=True, timeout=None, cwd=None, env=None, check=False):
     """:func:`subprocess.run` for the suite's commands, forked when :func:`forkable`; returns a ``CompletedProcess``."""
-    if not forkable(cmd, env):
+    if not forkable(cmd, env, cwd):
         return subprocess.run([str(c) for c in cmd], capture_output=capture_output, text=text, timeout=timeout,
                               cwd=cwd, env=env, check=check)
     proc = Forked(cmd, cwd=cwd, env=env)

@@ -49,6 +49,8 @@ def test_what_cannot_be_forked_runs_as_a_subprocess(monkeypatch):
     assert not launch.forkable([sys.executable, "-c", "print(1)"])
     assert not launch.forkable(["/usr/bin/python3", WCSAC[1]])  # another interpreter
     assert not launch.forkable([sys.executable, "/tmp/elsewhere.py"])
+    assert launch.forkable([sys.executable, "recipes/wcsac.py"], cwd=REPO)  # relative to the command's cwd
+    assert not launch.forkable([sys.executable, "recipes/wcsac.py"], cwd=REPO / "tests")
     monkeypatch.setenv(launch.FORCE_SUBPROCESS, "1")
     assert not launch.forkable([*WCSAC])
     done = launch.run([sys.executable, "-c", "import os; print(os.getpid())"], timeout=60)
