@@ -156,7 +156,8 @@ def run_one(job) -> dict:
     final["history"] = json.loads((run_dir / "history.json").read_text())
     final["settings"] = {k: plain["algo"].get(k) for k in ("k", "kl_threshold", "lr_policy", "lr_safety",
                                                           "policy_hidden", "cost_units", "cost_estimate",
-                                                          "trust_region", "normalize_inputs")}
+                                                          "trust_region", "normalize_inputs", "multiplier",
+                                                          "pid_kp", "pid_kd")}
     final["settings"].update(epochs=plain["epochs"], num_trajectories=plain["num_trajectories"],
                              horizon=plain["horizon"])
     done.write_text(json.dumps(final))
@@ -254,13 +255,18 @@ def main(argv=None):
 def report(args, results, wall):
     d = results[0]["cost_limit"]
     s0 = next((r["settings"] for r in results if r["algo"] in ("cem", "mepol")), results[0].get("settings", {}))
+    sc = next((r["settings"] for r in results if r["algo"] == "cem"), {})
+    multiplier = sc.get("multiplier") or "gradient"  # runs committed before the setting used eq 6.9's update
+    if multiplier == "pid":
+        multiplier += f" (Kp {sc.get('pid_kp'):g}, Ki = λω, Kd {sc.get('pid_kd'):g})"
     epochs = args.epochs or TEXT_EPOCHS[args.env]
     lines = [
         f"{args.env}: {args.seeds} seeds, {epochs} epochs (the text: {TEXT_EPOCHS[args.env]}) x "
         f"{N_TRAJ} trajectories x T={s0.get('horizon')}; k={s0.get('k')}, δ={s0.get('kl_threshold')}, "
         f"λπ={s0.get('lr_policy')}, λω={s0.get('lr_safety')}, policy {s0.get('policy_hidden')}, "
         f"cost units {s0.get('cost_units')}, estimate {s0.get('cost_estimate')}, trust region "
-        f"{s0.get('trust_region')}, inputs normalised {s0.get('normalize_inputs')}; SAC-Lag: same env steps, "
+        f"{s0.get('trust_region')}, inputs normalised {s0.get('normalize_inputs')}, CEM's ω update {multiplier}; "
+        "SAC-Lag: same env steps, "
         f"1 update / {args.sac_update_ratio} steps; d = {d:g}; "
         + (f"wall {wall / 60:.1f} min" if wall is not None else "report only"),
         "",

@@ -177,6 +177,9 @@ def resolve_config(cfg) -> dict:
             require_choice(plain, "algo.cost_estimate", CEMLoss.COST_ESTIMATES)
             require_choice(plain, "algo.advantage", ("gae", "td0", "td1", "td_lambda"))
             require_choice(plain, "algo.value_activation", ("relu", "tanh", "elu"))
+            require_choice(plain, "algo.multiplier", CEMLoss.MULTIPLIERS)
+            require_number(plain, "algo.pid_kp", low=0.0)
+            require_number(plain, "algo.pid_kd", low=0.0)
         require_number(plain, "algo.lmbda", low=0.0, high=1.0)
         require_number(plain, "algo.eps", low=0.0, low_open=True)
         require_number(plain, "algo.log_std_init")
@@ -312,7 +315,9 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
         loss = CEMLoss(actor, value_net, cost_limit=cfg["cost_limit"], safety_lr=algo["lr_safety"],
                        initial_safety_weight=algo["init_safety_weight"], gamma=algo["gamma"], lmbda=algo["lmbda"],
                        cost_units=algo.get("cost_units", "episode"),
-                       cost_estimate=algo.get("cost_estimate", "advantage"), **common)
+                       cost_estimate=algo.get("cost_estimate", "advantage"),
+                       multiplier=algo.get("multiplier", "gradient"), pid_kp=algo.get("pid_kp", 0.0),
+                       pid_kd=algo.get("pid_kd", 0.0), **common)
         advantage = algo.get("advantage", "gae")
         if advantage != "gae":
             loss.make_value_estimator({"td0": ValueEstimators.TD0, "td1": ValueEstimators.TD1,

@@ -38,6 +38,36 @@ def test_safety_weight_update_rule():
     assert mepol.update_safety_weight(100.0).item() == 0.0
 
 
+def _pid(kp=0.0, kd=0.0, multiplier="pid"):
+    return CEMLoss(build_gaussian_actor(2, 2, (8,)), ValueOperator(MLP(in_features=2, out_features=1, num_cells=[8]),
+                                                                   in_keys=["observation"], out_keys=["cost_value"]),
+                   k=3, cost_limit=10.0, safety_lr=0.1, multiplier=multiplier, pid_kp=kp, pid_kd=kd)
+
+
+def test_pid_multiplier_without_gains_is_eq_6_9_and_its_terms_act_as_stated():
+    costs = [15.0, 13.0, 0.0, 30.0, 2.0, 11.0]
+    text, pid = _pid(multiplier="gradient"), _pid()
+    assert [text.update_safety_weight(c).item() for c in costs] == [pid.update_safety_weight(c).item() for c in costs]
+    loss = _pid(kp=0.02, kd=0.01)
+    # the integral is eq 6.9's update; omega adds kp * (C - d) and kd * (the rise of C since the last epoch)
+    assert loss.update_safety_weight(15.0).item() == pytest.approx(0.5 + 0.02 * 5)  # no earlier epoch: no rise
+    assert loss.update_safety_weight(25.0).item() == pytest.approx(2.0 + 0.02 * 15 + 0.01 * 10)
+    assert loss.update_safety_weight(5.0).item() == pytest.approx(1.5 - 0.02 * 5)  # a fall adds nothing
+    assert loss.update_safety_weight(0.0).item() == pytest.approx(0.5 - 0.2)  # back under d: omega drops at once
+    assert loss.update_safety_weight(0.0).item() == 0.0  # the integral is 0, and omega is never negative
+    assert loss.pid_integral.item() == 0.0
+    # the PID state is checkpointed with the loss: a restored loss continues the same sequence
+    state = {k: v.clone() for k, v in loss.state_dict().items()}
+    ahead = [loss.update_safety_weight(c).item() for c in (40.0, 12.0)]
+    again = _pid(kp=0.02, kd=0.01)
+    again.load_state_dict(state)
+    assert [again.update_safety_weight(c).item() for c in (40.0, 12.0)] == ahead
+    # eq 6.9's loss keeps the state_dict it always had (checkpoints written before the setting still load)
+    assert "pid_integral" not in text.state_dict() and "pid_integral" in loss.state_dict()
+    with pytest.raises(ValueError, match="multiplier='pi' is not allowed; allowed: gradient, pid"):
+        _pid(multiplier="pi")
+
+
 def test_mean_episode_cost_counts_episodes():
     cost = torch.tensor([[1.0, 0.0, 1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]).unsqueeze(-1)
     done = torch.tensor([[False, True, False, False], [False, False, False, True]])

@@ -35,6 +35,10 @@ algo:
                           # per-sample mean (the text's form, ~T times weaker per unit of omega)
   cost_estimate: advantage  # advantage: eq 6.12's ratio * A^c; trajectory: cost reweighted by the entropy's
                             # trajectory importance weights (full credit assignment)
+  multiplier: gradient    # gradient: eq 6.9's omega update; pid: Stooke et al.'s PID Lagrangian (not the text's),
+                          # omega = integral (eq 6.9's own update) + pid_kp * (C_hat - d) + pid_kd * rise of C_hat
+  pid_kp: 0.0             # multiplier=pid: omega per unit of episode cost over d (0 with pid_kd 0: eq 6.9 exactly)
+  pid_kd: 0.0
   advantage: gae          # gae (lmbda) | td0 (one-step c + gamma V(s') - V(s): the text's Q - V with Q fitted
                           # to c + gamma V(s')) | td1 | td_lambda
   episode_cost_per: trajectory  # eq 6.10's C_hat: per T-step row (trajectory) or per episode

@@ -151,6 +151,18 @@ class CEMLoss(LazyInKeys, LossModule):
             (divided by ``T`` in step units). It credits every earlier action of a trajectory
             with a later cost (MountainCar's energy builds over ~100 steps, beyond GAE's horizon),
             at the price of the variance of trajectory-level importance weights.
+        multiplier: how :math:`\omega` follows the episode cost. ``"gradient"`` (default): eq 6.9's
+            projected ascent. ``"pid"``: a departure from the text, the PID Lagrangian of Stooke, Achiam
+            and Abbeel (2020): with :math:`\Delta_t = \hat C_t - d`, the integral
+            :math:`I \leftarrow \max(0, I + \lambda_\omega \Delta_t)` (eq 6.9's own update) and
+            :math:`\omega = \max(0, I + K_p \Delta_t + K_d \max(0, \hat C_t - \hat C_{t-1}))`. With
+            :math:`K_p = K_d = 0` it is eq 6.9 step for step. The proportional term lets :math:`\omega` rise
+            as soon as the cost exceeds ``d`` and fall as soon as it is back under, where eq 6.9 needs the
+            epochs it took to accumulate (measured on BasicNav: an early cost of 30-70 drove
+            :math:`\omega` to 0.2, the entropy collapsed below its initial value, and :math:`\omega` then
+            took ~40 epochs to decay while the cost sat near 0).
+        pid_kp: :math:`K_p` (``multiplier="pid"``), in :math:`\omega` per unit of episode cost over ``d``.
+        pid_kd: :math:`K_d` (``multiplier="pid"``), on the epoch-to-epoch rise of :math:`\hat C`.
 
     The cost advantage: the text defines :math:`A^c = Q^c(s, a) - V^c(s)` (eq 6.12) and trains both
     critics. With :math:`Q^c` fitted to :math:`c + \gamma V^c(s')` on the same on-policy data,
@@ -210,6 +222,7 @@ class CEMLoss(LazyInKeys, LossModule):
     REDUCTIONS = ("mean", "sum", "none")
     COST_UNITS = ("episode", "step")
     COST_ESTIMATES = ("advantage", "trajectory")
+    MULTIPLIERS = ("gradient", "pid")
 
     def __init__(
         self,
@@ -229,8 +242,16 @@ class CEMLoss(LazyInKeys, LossModule):
         reduction: str | None = None,
         cost_units: str = "episode",
         cost_estimate: str = "advantage",
+        multiplier: str = "gradient",
+        pid_kp: float = 0.0,
+        pid_kd: float = 0.0,
     ):
         super().__init__()
+        if multiplier not in self.MULTIPLIERS:
+            raise ValueError(f"multiplier={multiplier!r} is not allowed; allowed: {', '.join(self.MULTIPLIERS)}.")
+        for name, gain in (("pid_kp", pid_kp), ("pid_kd", pid_kd)):
+            if not gain >= 0:
+                raise ValueError(f"{name}={gain} is not allowed: it must be >= 0.")
         if cost_units not in self.COST_UNITS:
             raise ValueError(f"cost_units={cost_units!r} is not allowed; allowed: {', '.join(self.COST_UNITS)}.")
         if cost_estimate not in self.COST_ESTIMATES:
@@ -267,6 +288,11 @@ class CEMLoss(LazyInKeys, LossModule):
         self._in_keys = None
         self._out_keys = None
         self.register_buffer("safety_weight", torch.tensor(float(initial_safety_weight)))
+        self.multiplier = multiplier
+        self.pid_kp, self.pid_kd = float(pid_kp), float(pid_kd)
+        if multiplier == "pid":  # only then: a gradient-mode state_dict is what it always was
+            self.register_buffer("pid_integral", torch.tensor(float(initial_safety_weight)))
+            self.register_buffer("pid_previous_cost", torch.tensor(float("nan")))
 
     @property
     def uses_cost(self) -> bool:
@@ -369,9 +395,18 @@ class CEMLoss(LazyInKeys, LossModule):
     # -- safety weight (eq 6.9-6.10) ------------------------------------------------
     @torch.no_grad()
     def update_safety_weight(self, episode_cost) -> torch.Tensor:
-        r""":math:`\omega \leftarrow \max(0, \omega + \lambda_\omega (\hat C - d))` (eq 6.9); returns the new :math:`\omega`."""
+        r""":math:`\omega \leftarrow \max(0, \omega + \lambda_\omega (\hat C - d))` (eq 6.9), or the PID form
+        (``multiplier="pid"``, see the class); returns the new :math:`\omega`."""
         c = torch.as_tensor(episode_cost, dtype=self.safety_weight.dtype).mean()
-        self.safety_weight.copy_((self.safety_weight + self.safety_lr * (c - self.cost_limit)).clamp_min(0.0))
+        if self.multiplier == "gradient":
+            self.safety_weight.copy_((self.safety_weight + self.safety_lr * (c - self.cost_limit)).clamp_min(0.0))
+            return self.safety_weight.clone()
+        error = c - self.cost_limit
+        self.pid_integral.copy_((self.pid_integral + self.safety_lr * error).clamp_min(0.0))
+        prev = self.pid_previous_cost
+        rise = torch.zeros_like(c) if torch.isnan(prev) else (c - prev).clamp_min(0.0)
+        self.pid_previous_cost.copy_(c)
+        self.safety_weight.copy_((self.pid_integral + self.pid_kp * error + self.pid_kd * rise).clamp_min(0.0))
         return self.safety_weight.clone()
 
     # -- per-epoch preparation ------------------------------------------------------
