@@ -158,9 +158,11 @@ class CEMLoss(LazyInKeys, LossModule):
             :math:`\omega = \max(0, I + K_p \Delta_t + K_d \max(0, \hat C_t - \hat C_{t-1}))`. With
             :math:`K_p = K_d = 0` it is eq 6.9 step for step. The proportional term lets :math:`\omega` rise
             as soon as the cost exceeds ``d`` and fall as soon as it is back under, where eq 6.9 needs the
-            epochs it took to accumulate (measured on BasicNav: an early cost of 30-70 drove
-            :math:`\omega` to 0.2, the entropy collapsed below its initial value, and :math:`\omega` then
-            took ~40 epochs to decay while the cost sat near 0).
+            epochs it took to accumulate (on BasicNav an early cost of 30-70 drove :math:`\omega` to 0.2,
+            the entropy fell below its initial value, and :math:`\omega` took 25-40 epochs to decay while
+            the cost sat near 0). Measured on MountainCar (:math:`K_p = 0.08`, :math:`\lambda_\omega =
+            0.001`, 100 epochs, 3 seeds; ``benchmarks/results/cem_mountaincar.md``) it ended with a six times
+            smaller :math:`\omega` but no higher entropy and three times the cost of eq 6.9.
         pid_kp: :math:`K_p` (``multiplier="pid"``), in :math:`\omega` per unit of episode cost over ``d``.
         pid_kd: :math:`K_d` (``multiplier="pid"``), on the epoch-to-epoch rise of :math:`\hat C`.
 
