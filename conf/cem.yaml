@@ -15,6 +15,8 @@ defaults:
   - _self_
 
 seed: 0
+seeds: null               # SAC-Lag variants: a list, e.g. [0,1,2], trains these runs in one process (one batched
+                          # update per step), each in its own subdirectory; cem / mepol: a Hydra sweep (-m seed=0,1,2)
 epochs: null              # null: Table 6.1 (BasicNav 200, MountainCar/CartPole 300, ...)
 num_trajectories: 20      # trajectories per epoch ("the number of episodes is 20")
 horizon: null             # T; null: the env's max_episode_steps (Table 6.1's T)

@@ -5,13 +5,17 @@
     python recipes/cem.py env=basicnav algo=sac_lag_rf       # SAC-Lag with r = 0 (Table 6.2)
     python recipes/cem.py env=basicnav algo=sac_lag_ir       # SAC-Lag on the k-NN intrinsic reward
     python recipes/cem.py env=basicnav epochs=20 num_trajectories=8 horizon=400   # a short run
+    python recipes/cem.py env=mountaincar algo=sac_lag_ir seeds=[0,1,2]   # 3 SAC-Lag runs, one process
     python recipes/cem.py ... resume=true                    # continue a killed run
 
 Outputs in the Hydra run directory: ``progress.csv`` (per epoch: the k-NN entropy estimate,
 the mean episode cost, ω, D̂_KL, ... for CEM / MEPOL; periodic evaluations for SAC-Lag),
 ``checkpoint.pt``, ``policy.pt`` (a ``save_policy`` file that SaGui loads as a guide),
 ``state_density.png`` (figure 6.3's heat map with the unsafe region drawn) and
-``final.json`` (final entropy estimate, episode cost against d, safe-area coverage).
+``final.json`` (final entropy estimate, episode cost against d, safe-area coverage). With
+``seeds=[...]`` (SAC-Lag variants) each run has these in its own subdirectory, named as a Hydra
+multirun names it; the runs train with one batched update per step and each is the run its seed
+gives alone (:func:`run_sac_lag_group`).
 """
 
 from __future__ import annotations
@@ -75,12 +79,14 @@ from torchrl_safe.training.config import (  # noqa: E402
     validate_schedule,
 )
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
+from torchrl_safe.training.vectorized import run_configs, validate_seeds, write_run_files  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.transforms import KNNIntrinsicReward, ObservationBoundsNorm, RewardFree  # noqa: E402
 from torchrl_safe.transforms.bounds_norm import first_linear, fold_into_linear  # noqa: E402
 
 ALGOS = ("cem", "mepol", "sac_lag_rf", "sac_lag_ir")
 ON_POLICY = ("cem", "mepol")
+SAC_LAG = ("sac_lag_rf", "sac_lag_ir")  # seeds=[...] trains these as one vectorized group
 TABLE_FALLBACK = "pointgoal"  # envs without a Table 6.1 column take the navigation settings
 
 
@@ -354,25 +360,28 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
 
 
 # -- SAC-Lag-RF / SAC-Lag-IR -----------------------------------------------------------------------
-def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
+def sac_lag_transforms(cfg: dict, norm: ObservationBoundsNorm | None, blocks: int = 1) -> list:
+    """The env transforms of a SAC-Lag variant: r = 0, the k-NN intrinsic reward (SAC-Lag-IR; ``blocks``: one
+    memory per run of a group's shared env) and the input normalisation (the actor's and critics' input)."""
     algo = cfg["algo"]
+    extra = [RewardFree()]
+    if algo["name"] == "sac_lag_ir":
+        extra.append(KNNIntrinsicReward(algo["particle_key"], k=algo["intrinsic_k"], window=algo["intrinsic_window"],
+                                        features=algo.get("features"), add_to_reward=True,
+                                        scale=algo["intrinsic_scale"], blocks=blocks))
+    if norm is not None:
+        extra.append(norm.clone())
+    return extra
 
+
+def build_sac_lag(cfg: dict, run_dir: Path) -> dict:
+    """Env maker, actor, loss and trainer of one SAC-Lag-RF / -IR run (its periodic evaluations included)."""
+    algo = cfg["algo"]
     probe = make_env(cfg["env"]["name"], batch_size=1, seed=0, **cfg["env"].get("overrides", {}))
     # in place: the actor and every critic read the normalised "observation"; the intrinsic reward
     # (before it) and the evaluations (raw-input copies of the actor) see env units
     norm = input_normalization(cfg, probe, "observation")
-
-    def transforms():
-        extra = [RewardFree()]
-        if algo["name"] == "sac_lag_ir":
-            extra.append(KNNIntrinsicReward(algo["particle_key"], k=algo["intrinsic_k"],
-                                            window=algo["intrinsic_window"], features=algo.get("features"),
-                                            add_to_reward=True, scale=algo["intrinsic_scale"]))
-        if norm is not None:
-            extra.append(norm.clone())
-        return extra
-
-    make = lambda seed: build_env(cfg["env"], seed=seed, extra_transforms=transforms())  # noqa: E731
+    make = lambda seed: build_env(cfg["env"], seed=seed, extra_transforms=sac_lag_transforms(cfg, norm))  # noqa: E731
     env = make(cfg["seed"])
     actor, actor_net = build_actor(env, cfg["network"])
     loss, d_bar = build_loss(cfg, env, actor)
@@ -403,13 +412,65 @@ def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
                          project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames),
         evaluate=evaluate, eval_episodes=cfg["num_trajectories"], extra_state={"eval_seed": eval_seed},
     )
-    trainer.train(resume=cfg["resume"])
-    (run_dir / "history.json").write_text(json.dumps(eval_seed.history))  # every periodic evaluation, resumes included
-    save_policy(run_dir / "policy.pt", raw_input_actor(actor, build_tanh_normal_actor, actor_net, norm), "tanh_normal",
-                actor_net, observation_keys=observation_keys(env),
-                env=cfg["env"]["name"], overrides=cfg["env"].get("overrides", {}), algo=algo["name"],
+    return {"cfg": cfg, "run_dir": run_dir, "trainer": trainer, "loss": loss, "actor": actor, "actor_net": actor_net,
+            "norm": norm, "env": env, "eval_seed": eval_seed}
+
+
+def finish_sac_lag(run: dict) -> dict:
+    """Write a trained SAC-Lag run's ``history.json`` and ``policy.pt`` (raw-input actor)."""
+    cfg, run_dir, trainer = run["cfg"], run["run_dir"], run["trainer"]
+    # every periodic evaluation, resumes included
+    (run_dir / "history.json").write_text(json.dumps(run["eval_seed"].history))
+    save_policy(run_dir / "policy.pt", raw_input_actor(run["actor"], build_tanh_normal_actor, run["actor_net"],
+                                                       run["norm"]),
+                "tanh_normal", run["actor_net"], observation_keys=observation_keys(run["env"]),
+                env=cfg["env"]["name"], overrides=cfg["env"].get("overrides", {}), algo=cfg["algo"]["name"],
                 frames=trainer.frames)
     return {"frames": trainer.frames}
+
+
+def run_sac_lag(cfg: dict, run_dir: Path) -> dict:
+    run = build_sac_lag(cfg, run_dir)
+    run["trainer"].train(resume=cfg["resume"])
+    return finish_sac_lag(run)
+
+
+def run_sac_lag_group(cfgs: list[dict], run_dirs: list[Path]) -> list[dict]:
+    """``seeds=[...]``: the SAC-Lag runs of ``cfgs`` in one process, one batched update per step
+    (:class:`~torchrl_safe.training.vectorized.VectorizedOffPolicyTrainer`, as ``recipes/wcsac.py seeds=[...]``).
+
+    Each run is built as :func:`run_exploration` builds it alone (seeded, then its random stream captured) and
+    collects on its own block of one batched env (its seed's stream; SAC-Lag-IR: its own k-NN memory), so it is
+    the run its seed gives alone, with its own directory, checkpoints, ``history.json``, ``policy.pt`` and
+    ``final.json``."""
+    from torchrl_safe.objectives import VectorizedWCSAC
+    from torchrl_safe.training.vectorized import (VectorizedOffPolicyTrainer, capture_stream, common_resume_frames,
+                                                  run_stream)
+
+    first = cfgs[0]
+    configure_cpu(first["threads"])
+    if first["resume"]:  # before the loggers read each run's checkpoint frames
+        common_resume_frames(run_dirs)
+    runs, streams = [], []
+    for cfg, run_dir in zip(cfgs, run_dirs):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(cfg["seed"])
+        runs.append(build_sac_lag(cfg, run_dir))
+        streams.append(capture_stream())  # the run's stream: the one its seed started, continued
+    group = VectorizedWCSAC([r["loss"] for r in runs], lr=first["algo"]["lr"], tau=first["algo"]["tau"])
+    worlds = len(runs) * int(first["env"].get("num_envs", 1))
+
+    def make_batched_env(seed):
+        return build_env(first["env"], seed=seed, num_envs=worlds,
+                         extra_transforms=sac_lag_transforms(first, runs[0]["norm"], blocks=len(runs)))
+
+    VectorizedOffPolicyTrainer([r["trainer"] for r in runs], group, make_batched_env=make_batched_env,
+                               generators=streams).train(resume=first["resume"])
+    results = []
+    for run, stream in zip(runs, streams):
+        with run_stream(stream):  # the final evaluation continues the run's own stream
+            results.append(final_evaluation(run["cfg"], run["run_dir"], finish_sac_lag(run)))
+    return results
 
 
 class EvalSeed:
@@ -441,16 +502,15 @@ def run_exploration(cfg: dict, run_dir) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg["seed"])
     configure_cpu(cfg["threads"])
-    if cfg["algo"]["name"] in ON_POLICY:
-        info = run_on_policy(cfg, run_dir)
-        from torchrl_safe.modules import load_policy
+    info = run_on_policy(cfg, run_dir) if cfg["algo"]["name"] in ON_POLICY else run_sac_lag(cfg, run_dir)
+    return final_evaluation(cfg, run_dir, info)
 
-        actor, _ = load_policy(run_dir / "policy.pt")
-    else:
-        info = run_sac_lag(cfg, run_dir)
-        from torchrl_safe.modules import load_policy
 
-        actor, _ = load_policy(run_dir / "policy.pt")
+def final_evaluation(cfg: dict, run_dir: Path, info: dict) -> dict:
+    """The saved policy's state entropy, episode cost and coverage (``final.json``, ``state_density.png``)."""
+    from torchrl_safe.modules import load_policy
+
+    actor, _ = load_policy(run_dir / "policy.pt")
     final = evaluate_exploration(cfg, actor, cfg["seed"] + 10_000, run_dir,
                                  title=f"{cfg['algo']['name']} on {cfg['env']['name']}")
     final.update(info)
@@ -461,17 +521,31 @@ def run_exploration(cfg: dict, run_dir) -> dict:
 
 @hydra.main(config_path="../conf", config_name="cem", version_base="1.3")
 @exits_on_nonfinite
-def main(cfg: DictConfig) -> dict:
+def main(cfg: DictConfig) -> dict | list:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         validate_known_keys(cfg, "cem")
-        plain = resolve_config(cfg)
-        run_dir = Path(HydraConfig.get().runtime.output_dir)
-        check_run_settings(cfg, "cem", checkpoints=[run_dir / "checkpoint.pt"])
+        seeds = validate_seeds(cfg, algos=SAC_LAG)
+        runs = None
+        if seeds is None:
+            plains = [resolve_config(cfg)]
+            checkpoints = [run_dir / "checkpoint.pt"]
+        else:  # S SAC-Lag runs in one process, each in its own directory as a Hydra multirun lays them out
+            hydra_cfg = HydraConfig.get()
+            runs = run_configs(cfg, hydra_cfg.overrides.task, run_dir,
+                               hydra_cfg.job.config.override_dirname.exclude_keys)
+            plains = [resolve_config(r[0]) for r in runs]
+            checkpoints = [d / "checkpoint.pt" for _, d, _ in runs]
+        check_run_settings(cfg, "cem", checkpoints=checkpoints)
     except ConfigError as err:
         restore_hydra_files()  # a refused launch leaves .hydra/ describing the run the directory holds
         raise SystemExit(f"Invalid configuration: {err}") from None
     try:
-        return run_exploration(plain, run_dir)
+        if runs is None:
+            return run_exploration(plains[0], run_dir)
+        for run_cfg, d, overrides in runs:
+            write_run_files(run_cfg, d, overrides)
+        return run_sac_lag_group(plains, [d for _, d, _ in runs])
     except FileFormatError as err:  # a checkpoint or policy file that is not what it should be
         raise SystemExit(f"Refused: {err}") from None
 

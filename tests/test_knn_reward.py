@@ -67,3 +67,48 @@ def test_bad_settings():
     env = TransformedEnv(make_env("basicnav", batch_size=1), KNNIntrinsicReward("nope"))
     with pytest.raises(KeyError, match="nope"):
         env.observation_spec
+
+
+def test_blocks_score_and_remember_as_separate_transforms():
+    """blocks=S on S blocks of rows = S transforms, one per block (a vectorized group's runs share one env)."""
+    torch.manual_seed(0)
+    grouped = KNNIntrinsicReward(k=3, window=7, blocks=3)
+    alone = [KNNIntrinsicReward(k=3, window=7) for _ in range(3)]
+    for _ in range(6):  # the window wraps around
+        x = torch.randn(6, 2)
+        expected = torch.cat([t.score(part) for t, part in zip(alone, x.split(2))])
+        assert torch.equal(grouped.score(x), expected)
+        grouped.remember(x)
+        for t, part in zip(alone, x.split(2)):
+            t.remember(part)
+    for b, t in enumerate(alone):
+        assert torch.equal(grouped.memory[b], t.memory) and int(grouped.count[b]) == int(t.count)
+        assert int(grouped.cursor[b]) == int(t.cursor)
+    # the blocks' memories follow state_dict
+    copy = KNNIntrinsicReward(k=3, window=7, blocks=3)
+    copy.load_state_dict(grouped.state_dict())
+    x = torch.randn(6, 2)
+    assert torch.equal(copy.score(x), grouped.score(x))
+
+
+def test_blocks_in_an_env_match_one_env_per_block():
+    grouped = TransformedEnv(make_env("basicnav", batch_size=4, seed=0),
+                             KNNIntrinsicReward("agent_pos", k=2, window=16, blocks=2))
+    grouped.base_env.seed_blocks([5, 9])
+    alone = [TransformedEnv(make_env("basicnav", batch_size=2, seed=s), KNNIntrinsicReward("agent_pos", k=2, window=16))
+             for s in (5, 9)]
+    action = torch.tensor([[1.0, 0.2], [-0.5, 1.0], [0.3, -1.0], [-1.0, -0.4]])
+    def acting(a):
+        return lambda td: td.set("action", a)
+
+    td = grouped.rollout(12, acting(action), break_when_any_done=False)
+    parts = [env.rollout(12, acting(action[2 * b:2 * b + 2]), break_when_any_done=False) for b, env in enumerate(alone)]
+    assert torch.equal(td["next", "intrinsic_reward"], torch.cat([p["next", "intrinsic_reward"] for p in parts]))
+    assert td["next", "intrinsic_reward"].abs().sum() > 0
+
+
+def test_blocks_bad_settings():
+    with pytest.raises(ValueError, match="blocks"):
+        KNNIntrinsicReward(blocks=0)
+    with pytest.raises(ValueError, match="equal blocks"):
+        KNNIntrinsicReward(k=1, window=4, blocks=2).score(torch.zeros(3, 2))

@@ -129,9 +129,9 @@ def _plain(value):
     return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
 
 
-def validate_seeds(cfg, per_run: Sequence[str] = PER_RUN_KEYS) -> list[int] | None:
+def validate_seeds(cfg, per_run: Sequence[str] = PER_RUN_KEYS, algos: Sequence[str] = ("sac_lag",)) -> list[int] | None:
     """Check ``seeds`` and the per-run lists (``per_run`` keys; raises :class:`ConfigError`); returns the seeds
-    or None."""
+    or None. ``algos``: the ``algo.name`` s the recipe trains as a vectorized group (WCSAC / SAC-Lag losses)."""
     seeds = _plain(cfg.get("seeds"))
     lists = {k: _plain(cfg.get(k)) for k in per_run if isinstance(_plain(cfg.get(k)), list)}
     if seeds is None:
@@ -150,9 +150,10 @@ def validate_seeds(cfg, per_run: Sequence[str] = PER_RUN_KEYS) -> list[int] | No
         if len(value) != len(seeds):
             raise ConfigError(f"{key}={value} is not allowed: it has {len(value)} entries for {len(seeds)} seeds "
                               f"{seeds}; give one value per seed, or one number for all.")
-    if cfg["algo"]["name"] != "sac_lag":
+    if cfg["algo"]["name"] not in algos:
         raise ConfigError(f"seeds={seeds} is not allowed with algo={cfg['algo']['name']}: the vectorized runs are "
-                          "WCSAC / SAC-Lag runs (algo=sac_lag); run other algorithms as a Hydra sweep (-m seed=...).")
+                          f"WCSAC / SAC-Lag runs (algo={' or '.join(algos)}); run other algorithms as a Hydra sweep "
+                          "(-m seed=...).")
     if cfg["critic"]["name"] == "iqn" and list(_plain(cfg["critic"].get("head_hidden_sizes", [])) or []):
         raise ConfigError(f"critic.head_hidden_sizes={_plain(cfg['critic']['head_hidden_sizes'])} is not allowed "
                           "with seeds=[...]: the vectorized quantile critic needs a linear head "

@@ -5,7 +5,8 @@ r"""A k-NN state-entropy intrinsic reward (SAC-Lag-IR's reward, section 6.4.1).
 
 where :math:`s^{k\text{-NN}}` is the k-th nearest neighbour of the new state among a window
 of the most recent states (a FIFO memory shared by the env's worlds, after Seo et al.
-2021). States far from what was visited recently earn more. The memory holds the states
+2021; with ``blocks`` each block of worlds has its own, for the runs of a vectorized group).
+States far from what was visited recently earn more. The memory holds the states
 seen before the current step, so a state never finds itself; with fewer than ``k`` states
 remembered, the farthest remembered one is used, and an empty memory gives 0.
 """
@@ -35,6 +36,10 @@ class KNNIntrinsicReward(Transform):
         add_to_reward: also add ``scale * r_int`` to the env reward.
         scale: the weight of the intrinsic reward when added.
         reward_key: the reward entry to add to.
+        blocks: split the env's worlds (the flattened batch) into this many equal blocks of rows,
+            each with its own memory: block ``s`` then scores and remembers what the same transform
+            on an env of its worlds alone would (the runs of a ``seeds=[...]`` group share one env, run
+            ``s`` on block ``s``). 1: one memory for all worlds.
 
     The memory is a buffer of the module (it follows ``state_dict``); :meth:`forward` scores
     stored transitions against it without changing it, for offline use.
@@ -50,11 +55,14 @@ class KNNIntrinsicReward(Transform):
         add_to_reward: bool = False,
         scale: float = 1.0,
         reward_key="reward",
+        blocks: int = 1,
     ):
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"k={k} is not allowed: it must be a positive integer.")
         if not isinstance(window, int) or window < k:
             raise ValueError(f"window={window} is not allowed: it must be an integer >= k={k}.")
+        if isinstance(blocks, bool) or not isinstance(blocks, int) or blocks < 1:
+            raise ValueError(f"blocks={blocks!r} is not allowed: it must be a positive integer.")
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.k = k
         self.window = window
@@ -62,9 +70,12 @@ class KNNIntrinsicReward(Transform):
         self.add_to_reward = add_to_reward
         self.scale = float(scale)
         self.reward_key = reward_key
+        self.blocks = blocks
+        # one memory: [window, p] and scalar counters; blocks > 1: [blocks, window, p] and [blocks]
+        shape = () if blocks == 1 else (blocks,)
         self.register_buffer("memory", torch.empty(0))
-        self.register_buffer("count", torch.zeros((), dtype=torch.long))
-        self.register_buffer("cursor", torch.zeros((), dtype=torch.long))
+        self.register_buffer("count", torch.zeros(shape, dtype=torch.long))
+        self.register_buffer("cursor", torch.zeros(shape, dtype=torch.long))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         memory = state_dict.get(prefix + "memory")
@@ -80,30 +91,53 @@ class KNNIntrinsicReward(Transform):
         return x, batch
 
     def score(self, x: torch.Tensor) -> torch.Tensor:
-        """Intrinsic reward of each row of ``x`` (``[n, p]``) against the memory (``[n]``)."""
-        m = int(self.count)
+        """Intrinsic reward of each row of ``x`` (``[n, p]``; block ``s``: its ``s``-th ``n / blocks`` rows) against
+        the memory (``[n]``)."""
+        return torch.cat([self._score_block(part, b) for b, part in enumerate(self._split(x))])
+
+    @torch.no_grad()
+    def remember(self, x: torch.Tensor):
+        """Push the rows of ``x`` into the FIFO memory (block ``s``'s rows into its own)."""
+        x = x.detach()
+        if self.memory.numel() == 0:
+            shape = (self.window, x.shape[-1]) if self.blocks == 1 else (self.blocks, self.window, x.shape[-1])
+            self.memory = torch.zeros(shape, device=x.device)
+        if x.shape[-1] != self.memory.shape[-1]:
+            raise ValueError(f"state dimension {x.shape[-1]} does not match the memory's {self.memory.shape[-1]}.")
+        for b, part in enumerate(self._split(x)):
+            self._remember_block(part, b)
+
+    def _split(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if x.shape[0] % self.blocks:
+            raise ValueError(f"KNNIntrinsicReward(blocks={self.blocks}): {x.shape[0]} rows do not split into "
+                             f"{self.blocks} equal blocks (one per run of the env's worlds).")
+        return x.split(x.shape[0] // self.blocks) if self.blocks > 1 else (x,)
+
+    def _block(self, b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Block ``b``'s memory ``[window, p]`` and its count and cursor (views)."""
+        if self.blocks == 1:
+            return self.memory, self.count, self.cursor
+        return self.memory[b] if self.memory.numel() else self.memory, self.count[b], self.cursor[b]
+
+    def _score_block(self, x: torch.Tensor, b: int) -> torch.Tensor:
+        memory, count, _ = self._block(b)
+        m = int(count)
         if m == 0:
             return torch.zeros(x.shape[0], device=x.device)
-        memory = self.memory[:m].to(x.device)
+        memory = memory[:m].to(x.device)
         kk = min(self.k, m)
         d = torch.cdist(x, memory, compute_mode="donot_use_mm_for_euclid_dist")
         kth = d.topk(kk, dim=-1, largest=False).values[:, -1]
         return torch.log1p(kth)
 
-    @torch.no_grad()
-    def remember(self, x: torch.Tensor):
-        """Push the rows of ``x`` into the FIFO memory."""
-        x = x.detach()
-        if self.memory.numel() == 0:
-            self.memory = torch.zeros(self.window, x.shape[-1], device=x.device)
-        if x.shape[-1] != self.memory.shape[-1]:
-            raise ValueError(f"state dimension {x.shape[-1]} does not match the memory's {self.memory.shape[-1]}.")
+    def _remember_block(self, x: torch.Tensor, b: int) -> None:
+        memory, count, cursor = self._block(b)
         x = x[-self.window:]
         n = x.shape[0]
-        pos = (int(self.cursor) + torch.arange(n, device=x.device)) % self.window
-        self.memory[pos] = x.to(self.memory.device)
-        self.cursor.fill_((int(self.cursor) + n) % self.window)
-        self.count.fill_(min(self.window, int(self.count) + n))
+        pos = (int(cursor) + torch.arange(n, device=x.device)) % self.window
+        memory[pos] = x.to(memory.device)
+        cursor.fill_((int(cursor) + n) % self.window)
+        count.fill_(min(self.window, int(count) + n))
 
     def _write(self, td: TensorDictBase, r: torch.Tensor, batch) -> None:
         r = r.reshape(*batch, 1)
