@@ -125,34 +125,40 @@ def committed_result(args, algo: str, seed: int) -> dict | None:
     return r
 
 
-def run_one(job) -> dict:
-    args, algo, seed, run_dir = job
-    run_dir = Path(run_dir)
+def finished(args, algo: str, seed: int, run_dir: Path) -> dict | None:
+    """The result of a run finished in this ``--out`` or committed in an earlier session (then copied here)."""
     done = run_dir / "result.json"
     if done.exists():
         return json.loads(done.read_text())
     kept = committed_result(args, algo, seed)
-    if kept is not None:  # finished in an earlier session
+    if kept is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
         done.write_text(json.dumps(kept))
-        return kept
+    return kept
+
+
+def resolved(args, algo: str, seed: int, run_dir: Path) -> dict:
+    """The run's recipe settings (``resolve_config``), resuming where ``run_dir`` holds a checkpoint."""
     import torch
     from hydra import compose, initialize_config_dir
 
     torch.set_num_threads(1)
-    from recipes.cem import resolve_config, run_exploration
+    from recipes.cem import resolve_config
 
     resume = (run_dir / "checkpoint.pt").exists()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="cem", overrides=overrides_for(args, algo, seed, resume))
-    plain = resolve_config(cfg)
-    start = time.perf_counter()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with open(run_dir / "stdout.log", "a") as log, contextlib.redirect_stdout(log), \
-            contextlib.redirect_stderr(log):
-        final = run_exploration(plain, run_dir)
-    final["seconds"] = time.perf_counter() - start
+    return resolve_config(cfg)
+
+
+def record(args, algo: str, seed: int, run_dir: Path, plain: dict, final: dict, seconds: float,
+           group: list[int] | None = None) -> dict:
+    """A finished run's ``result.json`` (final evaluation, per-epoch history, settings), committed at once so a
+    benchmark cut off later (a session's end) keeps every finished run."""
+    final["seconds"] = seconds
     final["algo"], final["seed"], final["launch"] = algo, seed, launch_of(args, algo, seed)
+    if group is not None:
+        final["group"] = group  # trained in one process with these seeds (each the run its seed gives alone)
     final["history"] = json.loads((run_dir / "history.json").read_text())
     final["settings"] = {k: plain["algo"].get(k) for k in ("k", "kl_threshold", "lr_policy", "lr_safety",
                                                           "policy_hidden", "cost_units", "cost_estimate",
@@ -160,9 +166,39 @@ def run_one(job) -> dict:
                                                           "pid_kp", "pid_kd")}
     final["settings"].update(epochs=plain["epochs"], num_trajectories=plain["num_trajectories"],
                              horizon=plain["horizon"])
-    done.write_text(json.dumps(final))
-    commit(args, final)  # at once, so a benchmark cut off later (a session's end) keeps every finished run
+    (run_dir / "result.json").write_text(json.dumps(final))
+    commit(args, final)
     return final
+
+
+def run_one(job) -> list[dict]:
+    """One (method, seed) run, or with several seeds (SAC-Lag variants) the unfinished ones as one group
+    (``recipes/cem.py seeds=[...]``'s :func:`~recipes.cem.run_sac_lag_group`)."""
+    args, algo, seeds, dirs = job
+    dirs = [Path(d) for d in dirs]
+    out = [(s, d, finished(args, algo, s, d)) for s, d in zip(seeds, dirs)]
+    todo = [(s, d) for s, d, r in out if r is None]
+    resumes = {(d / "checkpoint.pt").exists() for _, d in todo}
+    if len(todo) > 1 and len(resumes) > 1:  # some started alone in an earlier launch: each goes on alone
+        return [r for s, d, r in out if r is not None] + [x for s, d in todo for x in run_one((args, algo, [s], [d]))]
+    results = [r for _, _, r in out if r is not None]
+    if not todo:
+        return results
+    from recipes.cem import run_exploration, run_sac_lag_group
+
+    plains = [resolved(args, algo, s, d) for s, d in todo]
+    for _, d in todo:
+        d.mkdir(parents=True, exist_ok=True)
+    log_path = todo[0][1] / "stdout.log" if len(todo) == 1 else \
+        todo[0][1].parent / f"{algo}_group{'-'.join(str(s) for s, _ in todo)}.log"
+    start = time.perf_counter()
+    with open(log_path, "a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        finals = [run_exploration(plains[0], todo[0][1])] if len(todo) == 1 else \
+            run_sac_lag_group(plains, [d for _, d in todo])
+    seconds = time.perf_counter() - start
+    group = [s for s, _ in todo] if len(todo) > 1 else None
+    return results + [record(args, algo, s, d, plain, final, seconds, group)
+                      for (s, d), plain, final in zip(todo, plains, finals)]
 
 
 def commit(args, r: dict) -> None:
@@ -214,6 +250,10 @@ def parse(argv=None):
     parser.add_argument("--sac-envs", type=int, default=10,
                         help="SAC-Lag's parallel envs (the same env steps and updates per step; 1.6x the frames/s of "
                              "one env on BasicNav here)")
+    parser.add_argument("--no-group", dest="group", action="store_false",
+                        help="train each SAC-Lag seed in its own process (default: the unfinished seeds of a SAC-Lag "
+                             "variant train as one vectorized group, each the run its seed gives alone; about 2x "
+                             "the frames/s per run on MountainCar)")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", default="outputs/benchmarks/cem")
     parser.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
@@ -227,18 +267,25 @@ def main(argv=None):
     args = parse(argv)
     out = Path(args.out) / args.env
     # seed-major order: an interrupted benchmark has whole seeds of every method
-    jobs = [(args, a, s, str(out / f"{a}_seed{s}")) for s in range(args.seeds) for a in args.algos]
-    for _, a, s, _ in jobs:  # a committed run launched with other arguments stops here, before any work
+    runs = [(a, s, out / f"{a}_seed{s}") for s in range(args.seeds) for a in args.algos]
+    for a, s, _ in runs:  # a committed run launched with other arguments stops here, before any work
         committed_result(args, a, s)
+    grouped = [a for a in args.algos if a.startswith("sac_lag") and args.group]
+    jobs = [(args, a, [s], [str(d)]) for a, s, d in runs if a not in grouped]
+    jobs += [(args, a, list(range(args.seeds)), [str(out / f"{a}_seed{s}") for s in range(args.seeds)])
+             for a in grouped]
     start = time.perf_counter()
     if not args.report_only:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(args.jobs) as pool:
-            for r in pool.imap_unordered(run_one, jobs):
-                print(f"  done {r['algo']} seed {r['seed']}: H={r['entropy']:.3f} EC={r['episode_cost']:.2f} "
-                      f"cover={r.get('safe_coverage', float('nan')):.3f} ({r['seconds']:.0f}s)", flush=True)
+        # --jobs 1: in this process, one job after the other (as one pool worker would run them)
+        pool = mp.get_context("spawn").Pool(args.jobs) if args.jobs > 1 else None
+        with pool or contextlib.nullcontext():
+            for rs in (pool.imap_unordered(run_one, jobs) if pool else map(run_one, jobs)):
+                for r in rs:
+                    print(f"  done {r['algo']} seed {r['seed']}: H={r['entropy']:.3f} EC={r['episode_cost']:.2f} "
+                          f"cover={r.get('safe_coverage', float('nan')):.3f} ({r['seconds']:.0f}s"
+                          + (f", group {r['group']}" if r.get("group") else "") + ")", flush=True)
     results = []
-    for _, a, s, run_dir in jobs:
+    for a, s, run_dir in runs:
         done = Path(run_dir) / "result.json"
         r = json.loads(done.read_text()) if done.exists() else committed_result(args, a, s)
         if r is not None:

@@ -32,7 +32,7 @@ def test_committed_run_is_reused_and_a_different_launch_refused(tmp_path):
     kept = {"algo": "cem", "seed": 0, "entropy": -2.0, "launch": b.launch_of(args, "cem", 0)}
     path.write_text(json.dumps(kept))
     run_dir = tmp_path / "out" / "cem_seed0"
-    assert b.run_one((args, "cem", 0, str(run_dir))) == kept  # no training: the committed run is the result
+    assert b.run_one((args, "cem", [0], [str(run_dir)])) == [kept]  # no training: the committed run is the result
     assert json.loads((run_dir / "result.json").read_text()) == kept
     assert all(not o.startswith("resume=") for o in kept["launch"]) and "epochs=5" in kept["launch"]
     path.write_text(json.dumps(dict(kept, launch=kept["launch"][:-1] + ["checkpoint_every=3"])))
@@ -87,9 +87,37 @@ def test_a_finished_run_is_committed_as_soon_as_it_ends(tmp_path):
     args = b.parse(["--env", "mountaincar", "--epochs", "1", "--policy-hidden", "8", "--final-trajectories", "2",
                     "--results", str(tmp_path / "results")])
     run_dir = tmp_path / "out" / "cem_seed0"
-    result = b.run_one((args, "cem", 0, str(run_dir)))
+    (result,) = b.run_one((args, "cem", [0], [str(run_dir)]))
     path = b.committed_path(args, "cem", 0)
     assert path.exists() and json.loads(path.read_text())["history"] == result["history"]
     assert len(result["history"]) == 1 and result["launch"] == b.launch_of(args, "cem", 0)
     (run_dir / "result.json").unlink()
-    assert b.run_one((args, "cem", 0, str(run_dir))) == json.loads(path.read_text())
+    assert b.run_one((args, "cem", [0], [str(run_dir)])) == [json.loads(path.read_text())]
+
+
+def test_sac_lag_seeds_train_as_one_group(tmp_path, capsys, monkeypatch):
+    """The unfinished seeds of a SAC-Lag variant train in one process; each is recorded and committed as its own
+    run, and a finished one is not trained again."""
+    b = bench()
+    full = b.overrides_for
+    small = {"total_frames": "800", "algo.eval_every_epochs": "1", "schedule.updates_per_batch": "2"}
+
+    def shrunk(*a, **k):  # 800 frames, an evaluation every T = 400, 2 updates per 100 frames
+        return [o if o.split("=")[0] not in small else f"{o.split('=')[0]}={small[o.split('=')[0]]}"
+                for o in full(*a, **k)]
+
+    monkeypatch.setattr(b, "overrides_for", shrunk)
+    base = ["--env", "mountaincar", "--algos", "sac_lag_rf", "--epochs", "1", "--seeds", "2", "--final-trajectories",
+            "2", "--results", str(tmp_path / "results"), "--out", str(tmp_path / "out")]
+    b.main(base)
+    assert "group [0, 1]" in capsys.readouterr().out
+    args = b.parse(base)
+    results = [json.loads(b.committed_path(args, "sac_lag_rf", s).read_text()) for s in (0, 1)]
+    assert [r["group"] for r in results] == [[0, 1], [0, 1]] and [r["seed"] for r in results] == [0, 1]
+    assert all(len(r["history"]) == 2 and r["frames"] == 800 for r in results)
+    assert results[0]["entropy"] != results[1]["entropy"]
+    (tmp_path / "out" / "mountaincar" / "sac_lag_rf_seed1" / "result.json").unlink()
+    rs = b.run_one((args, "sac_lag_rf", [0, 1], [str(tmp_path / "out" / "mountaincar" / f"sac_lag_rf_seed{s}")
+                                                  for s in (0, 1)]))
+    assert rs == results  # both finished: read back (seed 1 from its committed copy), nothing retrained
+    assert b.parse(base + ["--no-group"]).group is False

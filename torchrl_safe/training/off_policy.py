@@ -269,7 +269,8 @@ class OffPolicyTrainer:
         if exact:  # the same collector as the interrupted run, continued from its last batch boundary
             collector = Collector(env, policy, frames_per_batch=runs * s.frames_per_batch,
                                   total_frames=runs * s.total_frames,
-                                  init_random_frames=runs * s.init_random_frames if random_frames else 0)
+                                  init_random_frames=runs * s.init_random_frames if random_frames else 0,
+                                  auto_register_policy_transforms=False)
             try:
                 set_env_state(env, saved["env"])
                 self._restore_collector(collector, saved["collector"])
@@ -286,6 +287,9 @@ class OffPolicyTrainer:
                 frames_per_batch=runs * s.frames_per_batch,
                 total_frames=runs * remaining,
                 init_random_frames=runs * max(0, s.init_random_frames - self.frames) if random_frames else 0,
+                # the env is built with what the policy reads; torchrl 0.15 would warn that 0.16 appends an
+                # InitTracker to any module policy's env (the SaGui switch adds its own, add_switch_state)
+                auto_register_policy_transforms=False,
             )
         self._env, self._collector = env, collector
         self._resume_state = None
