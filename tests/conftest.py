@@ -37,3 +37,20 @@ def load_script(relative_path: str, module_name: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def csv_rows(path) -> list[dict]:
+    """The rows of a ``progress.csv`` (strings, as written)."""
+    import csv
+
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def group_run_dirs(root) -> dict:
+    """``{seed: directory}`` of a ``seeds=[...]`` launch in ``root``, read from each run's ``.hydra/config.yaml``."""
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    return {int(OmegaConf.load(c).seed): c.parent.parent for c in Path(root).glob("*/.hydra/config.yaml")}

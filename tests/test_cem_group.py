@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
@@ -10,9 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from omegaconf import OmegaConf
 
 from tests import launch
+from tests.conftest import csv_rows, group_run_dirs
 from torchrl_safe.training.checkpoint import KILL_ENV, checkpoint_frames
 
 REPO = Path(__file__).resolve().parents[1]
@@ -29,17 +28,8 @@ def _run(args, expect=0, env=None):
     return out
 
 
-def _rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
-
-
-def _run_dirs(root: Path) -> dict[int, Path]:
-    return {int(OmegaConf.load(c).seed): c.parent.parent for c in root.glob("*/.hydra/config.yaml")}
-
-
 def _same(single: Path, grouped: Path) -> None:
-    a_rows, b_rows = _rows(single / "progress.csv"), _rows(grouped / "progress.csv")
+    a_rows, b_rows = csv_rows(single / "progress.csv"), csv_rows(grouped / "progress.csv")
     assert len(a_rows) == len(b_rows) == 8
     for a, b in zip(a_rows, b_rows):
         for key in a:
@@ -59,14 +49,14 @@ def test_each_run_of_a_group_is_the_run_its_seed_gives_alone(tmp_path, env, algo
     final evaluations) is the run seed=s gives alone."""
     args = [f"env={env}", f"algo={algo}", *SMALL] + (["algo.intrinsic_k=3"] if algo == "sac_lag_ir" else [])
     _run([*args, "seeds=[3,0]", f"hydra.run.dir={tmp_path / 'group'}"])
-    runs = _run_dirs(tmp_path / "group")
+    runs = group_run_dirs(tmp_path / "group")
     assert sorted(runs) == [0, 3]
     for seed, run in runs.items():
         _run([*args, f"seed={seed}", f"hydra.run.dir={tmp_path / str(seed)}"])
         _same(tmp_path / str(seed), run)
         assert (run / "policy.pt").stat().st_size > 0 and (run / "state_density.png").stat().st_size > 0
     # the two runs differ (each has its own stream), so the comparison above could fail
-    assert _rows(runs[0] / "progress.csv")[-1] != _rows(runs[3] / "progress.csv")[-1]
+    assert csv_rows(runs[0] / "progress.csv")[-1] != csv_rows(runs[3] / "progress.csv")[-1]
 
 
 def test_a_killed_group_resumes_to_the_uninterrupted_runs(tmp_path):
@@ -76,10 +66,10 @@ def test_a_killed_group_resumes_to_the_uninterrupted_runs(tmp_path):
             "schedule.checkpoint_every=100"]
     _run([*args, f"hydra.run.dir={tmp_path / 'whole'}"])
     _run([*args, f"hydra.run.dir={tmp_path / 'cut'}"], env={KILL_ENV: "150"}, expect=-signal.SIGKILL)
-    cut = _run_dirs(tmp_path / "cut")
+    cut = group_run_dirs(tmp_path / "cut")
     assert all(checkpoint_frames(d) == 100 and not (d / "final.json").exists() for d in cut.values())
     _run([*args, f"hydra.run.dir={tmp_path / 'cut'}", "resume=true"])
-    whole = _run_dirs(tmp_path / "whole")
+    whole = group_run_dirs(tmp_path / "whole")
     for seed, run in cut.items():
         _same(whole[seed], run)
 

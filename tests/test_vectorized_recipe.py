@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -14,7 +13,7 @@ import torch
 from omegaconf import OmegaConf
 
 from tests import launch
-from tests.conftest import TINY
+from tests.conftest import TINY, csv_rows, group_run_dirs
 from torchrl_safe.training.config import ConfigError
 from torchrl_safe.training.vectorized import run_configs, validate_seeds
 
@@ -29,25 +28,12 @@ def _run(args, env=None, expect=0):
     return out
 
 
-def _rows(path):
-    with open(path) as f:
-        return list(csv.DictReader(f))
-
-
-def _run_dirs(root: Path) -> dict[int, Path]:
-    """``{seed: directory}`` of a seeds=[...] launch, read from each run's .hydra/config.yaml."""
-    out = {}
-    for cfg in root.glob("*/.hydra/config.yaml"):
-        out[int(OmegaConf.load(cfg).seed)] = cfg.parent.parent
-    return out
-
-
 def test_one_run_group_is_the_single_run(tmp_path):
     """seeds=[3] draws the same random numbers in the same order as seed=3: the same run to float rounding."""
     _run(["alpha=0.5", "seed=3", f"hydra.run.dir={tmp_path / 'single'}"])
     _run(["alpha=0.5", "seeds=[3]", f"hydra.run.dir={tmp_path / 'group'}"])
-    (run,) = _run_dirs(tmp_path / "group").values()
-    single, grouped = _rows(tmp_path / "single" / "progress.csv"), _rows(run / "progress.csv")
+    (run,) = group_run_dirs(tmp_path / "group").values()
+    single, grouped = csv_rows(tmp_path / "single" / "progress.csv"), csv_rows(run / "progress.csv")
     assert len(single) == len(grouped) == 6
     for a, b in zip(single, grouped):
         assert a.keys() == b.keys()
@@ -62,7 +48,7 @@ def test_one_run_group_is_the_single_run(tmp_path):
 
 def _same_run(single: Path, grouped: Path, rel: float = 1e-4) -> None:
     """The two runs' progress rows and final evaluation agree to ``rel`` (the first row, before any update, exactly)."""
-    a_rows, b_rows = _rows(single / "progress.csv"), _rows(grouped / "progress.csv")
+    a_rows, b_rows = csv_rows(single / "progress.csv"), csv_rows(grouped / "progress.csv")
     assert len(a_rows) == len(b_rows) > 0
     for i, (a, b) in enumerate(zip(a_rows, b_rows)):
         assert a.keys() == b.keys()
@@ -86,13 +72,13 @@ def test_each_run_of_a_group_is_the_run_its_seed_gives_alone(tmp_path, env):
              "schedule.eval_episodes_during_training=2"] if env == "pointgoal" else []
     seeds = [5, 0]
     _run(extra + ["seeds=[5,0]", f"hydra.run.dir={tmp_path / 'group'}"])
-    runs = _run_dirs(tmp_path / "group")
+    runs = group_run_dirs(tmp_path / "group")
     assert sorted(runs) == sorted(seeds)
     for seed in seeds:
         alone = tmp_path / f"alone{seed}"
         if env == "pointgoal":
             _run(extra + [f"seeds=[{seed}]", f"hydra.run.dir={alone}"])
-            (alone,) = _run_dirs(alone).values()
+            (alone,) = group_run_dirs(alone).values()
         else:
             _run(extra + [f"seed={seed}", f"hydra.run.dir={alone}"])
         _same_run(alone, runs[seed], rel=1e-2 if env == "pointgoal" else 1e-4)
@@ -102,7 +88,7 @@ def test_two_runs_killed_resumed_and_aggregated(tmp_path):
     args = ["seeds=[0,1]", "alpha=[0.25,0.5]", "schedule.checkpoint_every=100"]
     whole = tmp_path / "whole"
     _run(args + [f"hydra.run.dir={whole}"])
-    runs = _run_dirs(whole)
+    runs = group_run_dirs(whole)
     assert sorted(runs) == [0, 1]
     for seed, alpha in ((0, 0.25), (1, 0.5)):
         d = runs[seed]
@@ -127,7 +113,7 @@ def test_two_runs_killed_resumed_and_aggregated(tmp_path):
     shutil.copy(runs[1] / "checkpoint.prev.pt", stale)
     _run(args + [f"hydra.run.dir={cut}"], env={"TORCHRL_SAFE_TEST_SIGKILL_AT_FRAMES": "200"}, expect=-9)
     assert not stale.exists()
-    cut_runs = _run_dirs(cut)
+    cut_runs = group_run_dirs(cut)
     assert torch.load(cut_runs[0] / "checkpoint.pt", weights_only=True)["frames"] == 200
     assert torch.load(cut_runs[1] / "checkpoint.pt", weights_only=True)["frames"] == 100
     assert not (cut_runs[0] / "eval.json").exists()
@@ -135,7 +121,7 @@ def test_two_runs_killed_resumed_and_aggregated(tmp_path):
     for seed in (0, 1):
         state = torch.load(cut_runs[seed] / "checkpoint.pt", weights_only=True)
         assert state["frames"] == 300 and state["resumes"] == 1
-        assert [int(r["frames"]) for r in _rows(cut_runs[seed] / "progress.csv")] == list(range(50, 301, 50))
+        assert [int(r["frames"]) for r in csv_rows(cut_runs[seed] / "progress.csv")] == list(range(50, 301, 50))
         resumed = json.loads((cut_runs[seed] / "eval.json").read_text())
         assert resumed["expected_cost"] == pytest.approx(first[seed]["expected_cost"], rel=1e-5)
 
