@@ -16,7 +16,10 @@ SAC-Lag-RF/IR (Table 6.2) get the same number of env steps as CEM (epochs x 20 x
 gradient update per ``--sac-update-ratio`` env steps, and an evaluation (20 stochastic
 trajectories) every CEM-epoch's worth of frames. They collect from ``--sac-envs`` (10) envs at once,
 the same steps and updates per step in 100-frame batches; on BasicNav that gave 465 frames/s against
-285 with one env (20 000 frames each, one core), the gradient updates then being most of the time.
+285 with one env (20 000 frames each, one core), the gradient updates then being most of the time. The
+unfinished seeds of a SAC-Lag variant train as one group (``recipes/cem.py seeds=[...]``: one batched update per
+step, each run the run its seed gives alone; ``--no-group`` for one process per seed); a seed started alone in an
+earlier launch goes on alone.
 
 Printed per method, as mean ± std over seeds:
 
