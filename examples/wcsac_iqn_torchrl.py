@@ -101,8 +101,11 @@ def main(argv=None) -> dict:
     optimizer = torch.optim.Adam(loss.param_groups(args.lr), lr=args.lr)  # ω gets its own lr multiplier
     target_updater = SoftUpdate(loss, tau=args.tau)  # every target_*_params, the cost critic's included
     replay = TensorDictReplayBuffer(storage=LazyTensorStorage(args.buffer_size), batch_size=args.batch_size)
+    # auto_register_policy_transforms=False: the actor is not recurrent and needs no InitTracker (torchrl 0.15
+    # warns about any module policy that 0.16 will append one)
     collector = Collector(make(args.seed + 1), actor, frames_per_batch=args.frames_per_batch,
-                          total_frames=args.frames, init_random_frames=args.init_random_frames)
+                          total_frames=args.frames, init_random_frames=args.init_random_frames,
+                          auto_register_policy_transforms=False)
 
     cost_params = {k: v.detach().clone() for k, v in loss.named_parameters() if k.startswith("cost_critic")}
     target_before = {k: v.detach().clone() for k, v in loss.named_buffers() if "target_" in k and "cost" in k}

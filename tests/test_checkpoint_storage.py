@@ -108,6 +108,18 @@ def test_extending_a_finished_run_equals_the_longer_run(tmp_path):
     assert _final(*extended) == _final(*long)
 
 
+def test_the_collector_adds_no_transform_and_does_not_warn(tmp_path):
+    """The trainer's collectors (fresh and resumed) collect the env as built: no InitTracker appended, and none of
+    torchrl 0.15's FutureWarnings that 0.16 would append one to any module policy's env."""
+    for total, resume in ((40, False), (80, True)):
+        trainer = _trainer(tmp_path, total, resume_frames=40 if resume else None)[0]
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            trainer.train(resume=resume)
+        assert not [w for w in caught if "transforms required by the policy" in str(w.message)]
+        assert "is_init" not in trainer.replay.sample().keys()
+
+
 class _OpaqueSpy(SpyEnv):
     """An env that cannot save its state (as a third-party, gymnasium-wrapped env)."""
 
