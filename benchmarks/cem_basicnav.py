@@ -269,7 +269,8 @@ def parse(argv=None):
 def main(argv=None):
     args = parse(argv)
     out = Path(args.out) / args.env
-    # seed-major order: an interrupted benchmark has whole seeds of every method
+    # seed-major order (an interrupted benchmark has whole seeds of every method), then each grouped SAC-Lag
+    # variant's seeds as one job
     runs = [(a, s, out / f"{a}_seed{s}") for s in range(args.seeds) for a in args.algos]
     for a, s, _ in runs:  # a committed run launched with other arguments stops here, before any work
         committed_result(args, a, s)
