@@ -22,6 +22,9 @@ guide's limit kept and certified, a guide that never meets it refused), then one
 * ``lookahead_intervention``: the same, each proposal the guide's critic judges unsafe costing the student's learner
   1 (``sampling.intervention_cost=1.0``, :class:`~torchrl_safe.transforms.InterventionCost`): blocked, the student
   otherwise sees no cost at all, and its ω (so w = ω) falls to 0;
+* ``lookahead_intervention_small``: the same with κ = 0.05: at κ = 1 the interventions alone keep the student's
+  Q^c (about κ × the intervention rate / (1 - γ)) far above d̄ = 0.5, so ω grows without bound; at 0.05 a student
+  blocked in under about 10 % of its steps can meet d̄;
 * ``lookahead_policy_omega``: the same, with eq 3.14's safety-weight loss at the student's own actions
   (``algo.safety_actions=policy``, the text's a ~ pi) instead of the buffer's (published): under composite sampling
   the buffer's actions are mostly the guide's or blocked-safe ones, so the published form sees π_b's risk, not π°'s;
@@ -78,6 +81,8 @@ METHODS = {
     "lookahead_switch": ("SaGui look-ahead switch", ["sampling=lookahead_switch", "reg=sagui"]),
     "lookahead_intervention": ("look-ahead, intervention cost 1 (EGPO's)",
                                ["sampling=lookahead_switch", "reg=sagui", "sampling.intervention_cost=1.0"]),
+    "lookahead_intervention_small": ("look-ahead, intervention cost 0.05",
+                                     ["sampling=lookahead_switch", "reg=sagui", "sampling.intervention_cost=0.05"]),
     "lookahead_policy_omega": ("look-ahead, ω at π°'s actions (eq 3.14)",
                                ["sampling=lookahead_switch", "reg=sagui", "algo.safety_actions=policy"]),
     "lookahead_blocked": ("look-ahead, blocked proposals teach Q^c, ω at π°'s actions",
