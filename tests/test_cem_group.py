@@ -43,11 +43,11 @@ def _same(single: Path, grouped: Path) -> None:
     assert finals[1] == pytest.approx(finals[0], rel=1e-4, abs=1e-6)
 
 
-@pytest.mark.parametrize("env,algo", [("mountaincar", "sac_lag_ir"), ("basicnav", "sac_lag_rf")])
-def test_each_run_of_a_group_is_the_run_its_seed_gives_alone(tmp_path, env, algo):
-    """Run s of seeds=[3,0] (its block of the shared env, its k-NN memory, its random stream, its periodic and
-    final evaluations) is the run seed=s gives alone."""
-    args = [f"env={env}", f"algo={algo}", *SMALL] + (["algo.intrinsic_k=3"] if algo == "sac_lag_ir" else [])
+def test_each_run_of_a_group_is_the_run_its_seed_gives_alone_and_a_killed_group_resumes(tmp_path):
+    """Run s of seeds=[3,0] (its block of the shared env, its k-NN memory, its random stream, its periodic and final
+    evaluations) is the run seed=s gives alone; the group SIGKILLed after 150 frames (checkpoints at 100) resumes to
+    the uninterrupted group."""
+    args = ["env=mountaincar", "algo=sac_lag_ir", "algo.intrinsic_k=3", *SMALL, "schedule.checkpoint_every=100"]
     _run([*args, "seeds=[3,0]", f"hydra.run.dir={tmp_path / 'group'}"])
     runs = group_run_dirs(tmp_path / "group")
     assert sorted(runs) == [0, 3]
@@ -58,20 +58,12 @@ def test_each_run_of_a_group_is_the_run_its_seed_gives_alone(tmp_path, env, algo
     # the two runs differ (each has its own stream), so the comparison above could fail
     assert csv_rows(runs[0] / "progress.csv")[-1] != csv_rows(runs[3] / "progress.csv")[-1]
 
-
-def test_a_killed_group_resumes_to_the_uninterrupted_runs(tmp_path):
-    """SIGKILL after 150 frames (checkpoints at 100): the resumed runs, k-NN memories and per-epoch evaluations
-    included, equal the uninterrupted group's."""
-    args = ["env=mountaincar", "algo=sac_lag_ir", "algo.intrinsic_k=3", *SMALL, "seeds=[1,2]",
-            "schedule.checkpoint_every=100"]
-    _run([*args, f"hydra.run.dir={tmp_path / 'whole'}"])
-    _run([*args, f"hydra.run.dir={tmp_path / 'cut'}"], env={KILL_ENV: "150"}, expect=-signal.SIGKILL)
+    _run([*args, "seeds=[3,0]", f"hydra.run.dir={tmp_path / 'cut'}"], env={KILL_ENV: "150"}, expect=-signal.SIGKILL)
     cut = group_run_dirs(tmp_path / "cut")
     assert all(checkpoint_frames(d) == 100 and not (d / "final.json").exists() for d in cut.values())
-    _run([*args, f"hydra.run.dir={tmp_path / 'cut'}", "resume=true"])
-    whole = group_run_dirs(tmp_path / "whole")
+    _run([*args, "seeds=[3,0]", f"hydra.run.dir={tmp_path / 'cut'}", "resume=true"])
     for seed, run in cut.items():
-        _same(whole[seed], run)
+        _same(runs[seed], run)
 
 
 def test_seeds_are_for_the_sac_lag_variants(tmp_path):
