@@ -98,6 +98,7 @@ def test_blocks_in_an_env_match_one_env_per_block():
     alone = [TransformedEnv(make_env("basicnav", batch_size=2, seed=s), KNNIntrinsicReward("agent_pos", k=2, window=16))
              for s in (5, 9)]
     action = torch.tensor([[1.0, 0.2], [-0.5, 1.0], [0.3, -1.0], [-1.0, -0.4]])
+
     def acting(a):
         return lambda td: td.set("action", a)
 
