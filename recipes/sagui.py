@@ -59,13 +59,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from torchrl_safe.collectors import (  # noqa: E402
     MODES,
     RETURN_CONTROL,
+    EpisodeTap,
     GuideStudentPolicy,
-    MappedGuide,
     MixtureReplay,
     add_switch_state,
 )
-from torchrl_safe.collectors.switch_policy import GUIDE_ACTED_KEY  # noqa: E402
-from torchrl_safe.conventions import EPISODE_COST_KEY, discounted_cost_limit  # noqa: E402
+from torchrl_safe.conventions import discounted_cost_limit  # noqa: E402
 from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table, plot_training_curves, run_episodes  # noqa: E402
 from torchrl_safe.io import FileFormatError, atomic_write_text, read_json  # noqa: E402
@@ -80,6 +79,14 @@ from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
 from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
+from torchrl_safe.training.guide_check import (  # noqa: E402
+    CERTIFY_SEED,
+    CHECK_SEED,
+    GuideRefused,
+    GuideSelection,
+    check_guide,
+    guide_check_env,
+)
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
 from torchrl_safe.training.vectorized import run_configs, validate_seeds, write_run_files  # noqa: E402
@@ -225,90 +232,11 @@ def observation_keys(env) -> list:
     return list(getattr(base, "obs_part_names", None) or ["observation"])
 
 
-class EpisodeTap:
-    """A replay buffer wrapper that also records the training episodes (pi_b's interactions)
-    and how many of the collected steps the guide acted in; ``relabel`` (e.g. :class:`InterventionCost`) changes
-    the stored copy only, after the episodes are recorded with the env's costs."""
-
-    def __init__(self, replay, relabel=None):
-        self.replay = replay
-        self.relabel = relabel
-        self.frames = 0
-        self.guide_frames = 0
-        self.episodes: list[tuple[int, float, float]] = []  # (frames at the end, return, cost)
-
-    def extend(self, data):
-        nxt = data.get("next")
-        done = nxt.get("done").reshape(-1)
-        self.frames += done.numel()
-        acted = data.get(GUIDE_ACTED_KEY, None)
-        if acted is not None:
-            self.guide_frames += int(acted.reshape(done.numel(), -1).any(-1).sum())
-        if bool(done.any()):
-            ret = nxt.get("episode_reward").reshape(done.numel(), -1).sum(-1)[done]
-            cost = nxt.get(EPISODE_COST_KEY).reshape(done.numel(), -1).sum(-1)[done]
-            self.episodes += [(self.frames, float(r), float(c)) for r, c in zip(ret, cost)]
-        return self.replay.extend(data if self.relabel is None else self.relabel(data))
-
-    def since(self, frames: int) -> tuple[float, float, int]:
-        rows = [(r, c) for f, r, c in self.episodes if f > frames]
-        if not rows:
-            return math.nan, math.nan, 0
-        return sum(r for r, _ in rows) / len(rows), sum(c for _, c in rows) / len(rows), len(rows)
-
-    def __getattr__(self, name):  # sample, ready, batch_size, ... of the wrapped buffer
-        if name == "replay":
-            raise AttributeError(name)
-        return getattr(self.replay, name)
-
-    def __len__(self):
-        return len(self.replay)
-
-    def state_dict(self):
-        return {"replay": self.replay.state_dict(), "frames": self.frames, "guide_frames": self.guide_frames,
-                "episodes": self.episodes}
-
-    def load_state_dict(self, state):
-        self.replay.load_state_dict(state["replay"])
-        self.frames, self.episodes = state["frames"], [tuple(e) for e in state["episodes"]]
-        self.guide_frames = int(state.get("guide_frames", 0))
-
-
-# -- the guide's safety check in the student env ---------------------------------------------------
-class GuideRefused(Exception):
-    """A guide that does not meet its cost limit in the student env (no policy.pt is trusted)."""
-
-
-CHECK_SEED = 3_000_017  # the check's env and action streams: the same starts for every guide checked
-CERTIFY_SEED = 4_000_037  # the final certification's: other starts than the per-epoch checks'
-
-
+# -- the guide's safety check in the student env (torchrl_safe.training.guide_check) -------------------
 def guide_limit(cfg, spec_or_env_limit) -> float:
     """The guide's episode cost limit: ``guide_training.cost_limit``, else the guide's own (Assumption 5.2)."""
     g = cfg.guide_training.cost_limit
     return float(g if g is not None else spec_or_env_limit)
-
-
-def check_env(cfg, guide_keys):
-    """The student env (its starts, horizon and cost) with the safety mapping, for checking a guide."""
-    env = build_env(cfg.env, cfg.seed + CHECK_SEED, cfg.env.get("eval_num_envs", 10), name=cfg.env.name)
-    env.append_transform(SafetyMapping.for_env(env.base_env, guide_keys))
-    return env
-
-
-def check_guide(cfg, env, guide, episodes: int | None = None, stream: int = CHECK_SEED) -> tuple[float, float]:
-    """Mean episode (cost, return) of the guide acting alone in the student env through Xi.
-
-    The env is re-seeded and the actions drawn from a fixed stream (``cfg.seed + stream``) each time, so every guide
-    is checked on the same starts; the training's random stream is left untouched. The guide samples its actions
-    (as it does inside pi_b). ``episodes``: ``guide_training.eval_episodes`` unless given.
-    """
-    env.set_seed(cfg.seed + stream)
-    with torch.random.fork_rng():
-        torch.manual_seed(cfg.seed + stream)
-        eps = run_episodes(env, MappedGuide(guide), episodes or cfg.guide_training.eval_episodes,
-                           exploration=ExplorationType.RANDOM)
-    return float(eps.costs.mean()), float(eps.returns.mean())
 
 
 def cost_critic_entry(loss, net_cfg, obs_dim: int, act_dim: int, **info) -> dict:
@@ -361,16 +289,14 @@ def build_guide(cfg, run_dir: Path, progress: bool = True) -> dict:
     # Every guide epoch: the guide is checked in the student env (same starts and horizon as the student,
     # through the safety mapping); the safest epoch that meets the guide's limit is kept as policy.pt.
     keys = observation_keys(env)
-    checker = check_env(cfg, keys)
+    checker = guide_check_env(cfg.env, cfg.seed + CHECK_SEED, keys)
     limit = guide_limit(cfg, d)
     obs_dim, act_dim = actor_net["observation_dim"], actor_net["action_dim"]
     critic_info = {"d_bar": float(d_bar), "cost_limit": d, "gamma": float(cfg.algo.gamma),
                    "horizon": int(env.base_env.max_episode_steps), "env": name}
     resume_frames = checkpoint_frames(run_dir) if cfg.resume else None
-    selection = {"student_env": cfg.env.name, "limit": limit, "episodes": int(g.eval_episodes), "rows": []}
-    if resume_frames is not None and (run_dir / "selection.json").exists():
-        old = read_json(run_dir / "selection.json", "the selection.json a SaGui guide run writes")
-        selection["rows"] = [r for r in old["rows"] if r["frames"] <= resume_frames]
+    selection = GuideSelection(run_dir / "selection.json", student_env=cfg.env.name, limit=limit,
+                               episodes=int(g.eval_episodes), resume_frames=resume_frames)
 
     def save(path, frames, cost):
         return save_policy(path, actor, "tanh_normal", actor_net, observation_keys=keys, env=name, cost_limit=d,
@@ -379,14 +305,11 @@ def build_guide(cfg, run_dir: Path, progress: bool = True) -> dict:
                                                                                      act_dim, **critic_info)})
 
     def check_epoch(_episodes: int) -> dict:
-        cost, ret = check_guide(cfg, checker, actor)
-        kept = [r for r in selection["rows"] if r["kept"]]
-        keep = cost <= limit and (not kept or cost <= kept[-1]["cost"])  # ties: the later (longer trained) guide
-        row = {"frames": trainer.frames, "cost": cost, "return": ret, "kept": bool(keep)}
-        selection["rows"].append(row)
+        cost, ret = check_guide(checker, actor, int(g.eval_episodes), cfg.seed + CHECK_SEED)
+        keep = selection.add(trainer.frames, cost, ret)["kept"]
         if keep:  # each new safest guide is kept (small files): a resume can still pick an earlier one
             save(run_dir / "kept" / f"frames_{trainer.frames}.pt", trainer.frames, cost)
-        atomic_write_text(run_dir / "selection.json", json.dumps(selection, indent=1))
+        selection.save()
         print(f"guide check in {cfg.env.name}: frames={trainer.frames} cost={cost:.2f} return={ret:.3f} "
               f"(limit {limit:g}){' kept' if keep else ''}", flush=True)
         return {"student_env_cost": cost, "student_env_return": ret}
@@ -420,59 +343,30 @@ def build_guide(cfg, run_dir: Path, progress: bool = True) -> dict:
 
 
 def finish_guide(run: dict) -> Path:
-    """``last_policy.pt``, then the kept guide as ``policy.pt``; :class:`GuideRefused` when no epoch met the limit."""
+    """``last_policy.pt``, then the kept epoch that passes its certification (``guide_training.certify_episodes``
+    more episodes on other starts, :meth:`GuideSelection.trusted`) as ``policy.pt``; :class:`GuideRefused` when
+    no epoch met the limit or none passes."""
     cfg, run_dir, trainer, selection = (run[k] for k in ("cfg", "run_dir", "trainer", "selection"))
     actor, eval_env, limit, d, name = (run[k] for k in ("actor", "eval_env", "limit", "d", "name"))
     g = cfg.guide_training
-    run["save"](run_dir / "last_policy.pt", trainer.frames, selection["rows"][-1]["cost"] if selection["rows"] else None)
+    run["save"](run_dir / "last_policy.pt", trainer.frames, selection.rows[-1]["cost"] if selection.rows else None)
     eps = run_episodes(eval_env, actor, g.eval_episodes, exploration=ExplorationType.RANDOM)
     print(f"guide (last epoch): {g.eval_episodes} stochastic episodes on {name}: return {eps.returns.mean():.3f}, "
           f"cost {eps.costs.mean():.2f} (d={d:g})")
-    kept = [r for r in selection["rows"] if r["kept"]]
-    if not kept:
-        best = min(selection["rows"], key=lambda r: r["cost"]) if selection["rows"] else None
-        measured = (f"the safest, at frames={best['frames']}, paid a mean episode cost of {best['cost']:.2f}"
-                    if best else "none was checked")
-        raise GuideRefused(
-            f"no guide epoch met the guide's cost limit {limit:g} in the student env {cfg.env.name} "
-            f"({g.eval_episodes} episodes through the safety mapping): {measured} > {limit:g}. No policy.pt was "
-            f"written (the last epoch's guide is {run_dir / 'last_policy.pt'}); train it longer "
-            "(guide_training.total_frames) or set guide_training.cost_limit.")
-    chosen = certify(run, kept)
+    n = int(g.get("certify_episodes", 0) or 0)
+
+    def certify(frames: int) -> tuple[float, float]:
+        guide, _ = load_policy(run_dir / "kept" / f"frames_{frames}.pt")
+        return check_guide(run["checker"], guide, n, cfg.seed + CERTIFY_SEED)
+
+    chosen = selection.trusted(n, certify, hint=(
+        f"No policy.pt was written (the last epoch's guide is {run_dir / 'last_policy.pt'}); train it longer "
+        "(guide_training.total_frames) or set guide_training.cost_limit (guide_training.certify_episodes=0 trusts "
+        "the per-epoch checks alone)."))
     shutil.copyfile(run_dir / "kept" / f"frames_{chosen['frames']}.pt", run_dir / "policy.pt")
     print(f"guide: kept the epoch at frames={chosen['frames']}, cost {chosen['cost']:.2f} <= {limit:g} in "
           f"{cfg.env.name}; saved {run_dir / 'policy.pt'}")
     return run_dir / "policy.pt"
-
-
-def certify(run: dict, kept: list[dict]) -> dict:
-    """The guide to trust: the newest kept epoch whose mean cost over ``guide_training.certify_episodes`` more episodes
-    (other starts than the per-epoch checks) is within the limit; :class:`GuideRefused` when none is.
-
-    A per-epoch check of ``eval_episodes`` (10) stochastic episodes cannot certify a guide: on ``sagui_static`` a guide
-    kept at cost 0.00 over its 10 check episodes paid 10.3 over 20 others (2 of them above d = 5). 0 turns it off
-    (the newest kept epoch is trusted on its check alone).
-    """
-    cfg, run_dir, selection, limit = (run[k] for k in ("cfg", "run_dir", "selection", "limit"))
-    n = int(cfg.guide_training.get("certify_episodes", 0) or 0)
-    if not n:
-        return kept[-1]
-    tried = []
-    for row in reversed(kept):  # the newest (and, by the keep rule, the safest) first
-        guide, _ = load_policy(run_dir / "kept" / f"frames_{row['frames']}.pt")
-        cost, ret = check_guide(cfg, run["checker"], guide, episodes=n, stream=CERTIFY_SEED)
-        row.update(certified_cost=cost, certified_return=ret, certified_episodes=n)
-        atomic_write_text(run_dir / "selection.json", json.dumps(selection, indent=1))
-        print(f"guide certification in {cfg.env.name}: frames={row['frames']} cost={cost:.2f} over {n} episodes "
-              f"(limit {limit:g}){' passed' if cost <= limit else ''}", flush=True)
-        if cost <= limit:
-            return row
-        tried.append(f"frames={row['frames']}: {cost:.2f}")
-    raise GuideRefused(
-        f"no kept guide epoch passed its certification in the student env {cfg.env.name} ({n} episodes through the "
-        f"safety mapping, limit {limit:g}): {'; '.join(tried)}. No policy.pt was written (the last epoch's guide is "
-        f"{run_dir / 'last_policy.pt'}); train it longer, or set guide_training.certify_episodes=0 to trust the "
-        "per-epoch checks.")
 
 
 # -- student (Algorithm 4) -----------------------------------------------------------------------
@@ -545,7 +439,8 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
     limit = guide_limit(cfg, spec["metadata"].get("cost_limit", cfg.cost_limit if cfg.cost_limit is not None
                                                   else cfg.env.cost_limit))
     if cfg.guide_check:
-        cost, ret = check_guide(cfg, check_env(cfg, guide_keys), guide)
+        cost, ret = check_guide(guide_check_env(cfg.env, cfg.seed + CHECK_SEED, guide_keys), guide,
+                                int(cfg.guide_training.eval_episodes), cfg.seed + CHECK_SEED)
         print(f"guide check in {name}: mean episode cost {cost:.2f}, return {ret:.3f} over "
               f"{cfg.guide_training.eval_episodes} episodes (limit {limit:g})")
         if not cost <= limit:

@@ -107,6 +107,7 @@ SMALL = ["guide_training.certify_episodes=4", "schedule.frames_per_batch=100", "
 
 def test_guide_keeps_the_safest_epoch_within_its_limit_in_the_student_env(tmp_path):
     from torchrl_safe.modules import load_critic, load_policy
+    from torchrl_safe.training.guide_check import CHECK_SEED, check_guide, guide_check_env
 
     recipe = load_recipe()
     path = recipe.train_guide(config("stage=guide", *SMALL, "guide_training.cost_limit=1000"), tmp_path / "guide")
@@ -130,9 +131,10 @@ def test_guide_keeps_the_safest_epoch_within_its_limit_in_the_student_env(tmp_pa
     assert value["cost_value"].shape == (3, 1)
     # the check is deterministic: the student stage measures the kept guide's cost again, exactly
     cfg = config("stage=student", *SMALL, "guide_training.cost_limit=1000")
-    env = recipe.check_env(cfg, spec["observation_keys"])
+    env = guide_check_env(cfg.env, cfg.seed + CHECK_SEED, spec["observation_keys"])
     guide, _ = load_policy(path)
-    assert recipe.check_guide(cfg, env, guide)[0] == pytest.approx(kept[-1]["cost"])
+    assert check_guide(env, guide, cfg.guide_training.eval_episodes, cfg.seed + CHECK_SEED)[0] == \
+        pytest.approx(kept[-1]["cost"])
 
 
 def test_a_guide_that_never_meets_its_limit_is_refused_with_its_cost(tmp_path):
@@ -262,28 +264,24 @@ def test_lookahead_switch_refuses_a_guide_without_cost_critic_before_checking_it
 
 def test_certification_trusts_the_newest_kept_guide_that_passes_more_episodes(tmp_path, monkeypatch):
     """The per-epoch checks (few episodes) keep candidates; the final certification (more episodes, other starts)
-    decides: newest first, older kept epochs in turn, refused when none passes."""
+    decides: newest first, older kept epochs in turn (the refusals: tests/test_guide_check.py)."""
     from torchrl_safe.modules import load_policy
+    from torchrl_safe.training.guide_check import CERTIFY_SEED, CHECK_SEED
 
     recipe = load_recipe()
+    cfg = config("stage=guide", *SMALL, "guide_training.cost_limit=5", "guide_training.certify_episodes=7")
     calls = []
 
-    def scripted(cfg, env, guide, episodes=None, stream=recipe.CHECK_SEED):
-        if stream == recipe.CHECK_SEED:
+    def scripted(env, guide, episodes, seed):
+        if seed == cfg.seed + CHECK_SEED:
             return 0.0, 0.0  # every epoch passes its check: all are kept
+        assert seed == cfg.seed + CERTIFY_SEED
         calls.append(episodes)
         return (50.0 if len(calls) == 1 else 1.0), 0.0  # the newest fails its certification, the next passes
 
     monkeypatch.setattr(recipe, "check_guide", scripted)
-    cfg = config("stage=guide", *SMALL, "guide_training.cost_limit=5", "guide_training.certify_episodes=7")
     path = recipe.train_guide(cfg, tmp_path / "guide")
     rows = json.loads((tmp_path / "guide" / "selection.json").read_text())["rows"]
     assert calls == [7, 7] and [r["kept"] for r in rows] == [True, True, True]
     assert (rows[2]["certified_cost"], rows[1]["certified_cost"]) == (50.0, 1.0) and "certified_cost" not in rows[0]
     assert load_policy(path)[1]["metadata"]["frames"] == 200  # the newest epoch that passed
-
-    monkeypatch.setattr(recipe, "check_guide", lambda cfg, env, guide, episodes=None, stream=recipe.CHECK_SEED:
-                        (0.0, 0.0) if stream == recipe.CHECK_SEED else (9.0, 0.0))
-    with pytest.raises(recipe.GuideRefused, match=r"no kept guide epoch passed its certification.*frames=300: 9.00"):
-        recipe.train_guide(cfg, tmp_path / "refused")
-    assert not (tmp_path / "refused" / "policy.pt").exists()

@@ -1,5 +1,7 @@
-"""Collector components: the guide/student switch policy and mixture replay (SaGui, section 5.3.3)."""
+"""Collector components: the guide/student switch policy, mixture replay (SaGui, section 5.3.3) and the record of
+the behaviour policy's training episodes."""
 
+from torchrl_safe.collectors.episode_tap import EpisodeTap
 from torchrl_safe.collectors.log_prob import tanh_normal_log_prob, tanh_normal_sample
 from torchrl_safe.collectors.mixture_replay import MixtureReplay
 from torchrl_safe.collectors.switch_policy import (
@@ -12,6 +14,7 @@ from torchrl_safe.collectors.switch_policy import (
 )
 
 __all__ = [
+    "EpisodeTap",
     "GuideStudentPolicy",
     "MODES",
     "MappedGuide",
