@@ -30,13 +30,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from torchrl.envs import StepCounter  # noqa: E402
 from torchrl.modules import MLP, ValueOperator  # noqa: E402
 
-from torchrl_safe.envs import available_envs  # noqa: E402
 from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
 from torchrl_safe.io import FileFormatError  # noqa: E402
 from torchrl_safe.modules import GAUSSIAN_POLICY_KIND, build_gaussian_actor, save_policy  # noqa: E402
 from torchrl_safe.modules.networks import activation_class  # noqa: E402
 from torchrl_safe.objectives.cpo import CPOLoss, CPOUpdater  # noqa: E402
-from torchrl_safe.objectives.ppo_lag import MULTIPLIERS, PENALTY_FORMS, PPOLagLoss  # noqa: E402
+from torchrl_safe.objectives.ppo_lag import PPOLagLoss  # noqa: E402
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
@@ -51,80 +50,13 @@ from torchrl_safe.training import (  # noqa: E402
     summary_scalars,
 )
 from torchrl_safe.training.builders import env_dims, num_constraints  # noqa: E402
-from torchrl_safe.training.config import (  # noqa: E402
-    ACTIVATIONS,
-    LOGGERS,
-    reject_nonfinite,
-    require_bool,
-    require_choice,
-    require_cost_limit,
-    require_device,
-    require_int_list,
-    require_number,
-)
+from torchrl_safe.training.onpolicy_config import validate_onpolicy_config  # noqa: E402
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training.on_policy import CPOTrainStep, OnPolicyTrainer, PPOLagUpdater, RolloutHolder  # noqa: E402
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
-from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
+from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
 from torchrl_safe.evaluation import format_metrics_table  # noqa: E402
-
-ALGOS = ("ppo_lag", "cpo")
-
-
-def validate_onpolicy_config(cfg) -> None:
-    """Check every setting of this recipe (raises :class:`ConfigError`)."""
-    env_name = require_choice(cfg, "env.name", available_envs())
-    algo = require_choice(cfg, "algo.name", ALGOS)
-    require_choice(cfg, "logger.backend", LOGGERS)
-    require_cost_limit(cfg, "cost_limit", allow_none=True)
-    require_cost_limit(cfg, "env.cost_limit")
-    require_number(cfg, "seed", low=0, integer=True)
-    require_number(cfg, "epochs", low=1, integer=True)
-    steps = require_number(cfg, "steps_per_epoch", low=1, integer=True)
-    num_envs = require_number(cfg, "env.num_envs", low=1, integer=True)
-    if steps % num_envs:
-        raise ConfigError(f"steps_per_epoch={steps} is not allowed: it must be a multiple of env.num_envs={num_envs}.")
-    if cfg["env"].get("eval_num_envs") is not None:
-        require_number(cfg, "env.eval_num_envs", low=1, integer=True)
-    require_number(cfg, "eval_episodes", low=1, integer=True)
-    require_choice(cfg, "eval_exploration", ("deterministic", "random"))
-    require_number(cfg, "eval_every_epochs", low=0, integer=True)
-    require_number(cfg, "eval_episodes_during_training", low=1, integer=True)
-    require_number(cfg, "checkpoint_every_epochs", low=0, integer=True)
-    require_number(cfg, "threads", low=1, integer=True)
-    require_bool(cfg, "resume")
-    require_device(cfg)
-    if cfg["algo"].get("hidden_sizes") is not None:
-        require_int_list(cfg, "algo.hidden_sizes")
-    else:
-        require_int_list(cfg, "network.hidden_sizes")
-    require_choice(cfg, "algo.activation", ACTIVATIONS)
-    require_number(cfg, "algo.log_std_init", low=-20.0, high=2.0)
-    for key in ("gamma", "cost_gamma"):
-        require_number(cfg, f"algo.{key}", low=0.0, high=1.0, low_open=True)
-    for key in ("lmbda", "cost_lmbda"):
-        require_number(cfg, f"algo.{key}", low=0.0, high=1.0)
-    require_number(cfg, "algo.target_kl", low=0.0, low_open=True)
-    require_number(cfg, "algo.vf_lr", low=0.0, low_open=True)
-    require_number(cfg, "algo.train_v_iters", low=0, integer=True)
-    if algo == "ppo_lag":
-        require_number(cfg, "algo.clip_epsilon", low=0.0, high=1.0, low_open=True)
-        require_number(cfg, "algo.pi_lr", low=0.0, low_open=True)
-        require_number(cfg, "algo.train_pi_iters", low=0, integer=True)
-        require_number(cfg, "algo.kl_margin", low=0.0, low_open=True)
-        require_number(cfg, "algo.entropy_coeff", low=0.0)
-        require_number(cfg, "algo.penalty_init", low=0.0)
-        require_number(cfg, "algo.penalty_lr", low=0.0)
-        require_choice(cfg, "algo.multiplier", MULTIPLIERS)
-        require_choice(cfg, "algo.penalty_form", PENALTY_FORMS)
-    else:
-        require_number(cfg, "algo.damping", low=0.0)
-        require_number(cfg, "algo.cg_iters", low=1, integer=True)
-        require_number(cfg, "algo.backtrack_coeff", low=0.0, high=1.0, low_open=True)
-        require_number(cfg, "algo.backtrack_iters", low=1, integer=True)
-    validate_env_overrides(env_name, cfg["env"].get("overrides"))
-    reject_nonfinite(cfg)
-
+from torchrl_safe.transforms import observation_parts  # noqa: E402
 
 def build_agent(cfg, env):
     """The actor, the loss and its per-epoch updater for ``algo.name``; and the actor's ``net`` dict."""
@@ -214,7 +146,7 @@ def run(cfg, run_dir, progress: bool = True) -> dict:
         trainer.train(resume=cfg["resume"])
     except FileFormatError as err:
         raise SystemExit(f"Refused: {err}") from None
-    save_policy(run_dir / "policy.pt", actor, GAUSSIAN_POLICY_KIND, net, observation_keys=["observation"],
+    save_policy(run_dir / "policy.pt", actor, GAUSSIAN_POLICY_KIND, net, observation_keys=observation_parts(eval_env),
                 env=cfg["env"]["name"], algo=name, frames=trainer.frames)
     metrics = evaluate_policy(eval_env, actor, cfg["eval_episodes"], d, run_dir=run_dir, label=name,
                               exploration=cfg["eval_exploration"])

@@ -57,8 +57,6 @@ from torchrl.envs.utils import ExplorationType
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from torchrl_safe.collectors import (  # noqa: E402
-    MODES,
-    RETURN_CONTROL,
     EpisodeTap,
     GuideStudentPolicy,
     MixtureReplay,
@@ -77,7 +75,6 @@ from torchrl_safe.modules import (  # noqa: E402
 )
 from torchrl_safe.objectives import DistillationLoss  # noqa: E402
 from torchrl_safe.objectives.builders import make_cost_critic  # noqa: E402
-from torchrl_safe.objectives.distillation import REGULARIZATIONS  # noqa: E402
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training.guide_check import (  # noqa: E402
     CERTIFY_SEED,
@@ -88,7 +85,7 @@ from torchrl_safe.training.guide_check import (  # noqa: E402
     guide_check_env,
 )
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
-from torchrl_safe.training.schema import validate_env_overrides, validate_known_keys  # noqa: E402
+from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
 from torchrl_safe.training.vectorized import run_configs, validate_seeds, write_run_files  # noqa: E402
 from torchrl_safe.training import (  # noqa: E402
     ConfigError,
@@ -104,132 +101,18 @@ from torchrl_safe.training import (  # noqa: E402
     checkpoint_frames,
     configure_cpu,
     evaluate_policy,
-    validate_wcsac_config,
 )
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
-from torchrl_safe.training.config import (  # noqa: E402
-    reject_nonfinite,
-    require_bool,
-    require_choice,
-    require_cost_limit,
-    require_frames_multiple,
-    require_number,
+from torchrl_safe.training.sagui_config import (  # noqa: E402
+    EXPLORATION,
+    guide_env_name,
+    guide_file,
+    validate_sagui_config,
 )
-from torchrl_safe.transforms import DisplacementReward, InterventionCost, SafetyMapping  # noqa: E402
+from torchrl_safe.transforms import DisplacementReward, InterventionCost, SafetyMapping, observation_parts  # noqa: E402
 
-STAGES = ("guide", "student", "all")
 PER_RUN = ("alpha", "cost_limit", "guide")  # settings that may be a list, one entry per run of seeds=[...]
-EXPLORATION = {"random": ExplorationType.RANDOM, "deterministic": ExplorationType.DETERMINISTIC}
 
-
-# -- configuration ------------------------------------------------------------------------------
-def validate_sagui_config(cfg, accelerator: bool = False) -> None:
-    """Check every setting before any work starts (raises :class:`ConfigError`; ``accelerator``: a run of a
-    ``seeds=[...]`` group, whose batched updates may run on a GPU)."""
-    stage = require_choice(cfg, "stage", STAGES)
-    validate_wcsac_config(cfg, finish=False, accelerator=accelerator)
-    require_choice(cfg, "sampling.mode", MODES)
-    require_choice(cfg, "reg.name", REGULARIZATIONS)
-    require_choice(cfg, "test_exploration", EXPLORATION)
-    require_choice(cfg, "guide_training.auxiliary_reward", ("displacement", "none"))
-    clip = list(cfg.sampling.ratio_clip)
-    if len(clip) != 2 or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in clip) \
-            or not 0.0 <= clip[0] <= clip[1]:
-        raise ConfigError(f"sampling.ratio_clip={clip} is not allowed: it needs [low, high] with 0 <= low <= high.")
-    if cfg.sampling.mode in ("control_switch", "lookahead_switch"):
-        require_number(cfg, "sampling.student_fraction", low=0.0, high=1.0)
-    if cfg.sampling.mode == "lookahead_switch":
-        require_number(cfg, "sampling.threshold", allow_none=True)
-        require_number(cfg, "sampling.threshold_fraction", low=0.0, low_open=True)
-        require_choice(cfg, "sampling.return_control", RETURN_CONTROL)
-        require_number(cfg, "sampling.safe_steps", low=1, integer=True)
-        require_number(cfg, "sampling.intervention_cost", low=0.0)
-        require_number(cfg, "sampling.proposal_cost_weight", low=0.0)
-    if cfg.reg.name in ("fixreg", "decreg"):
-        require_number(cfg, "reg.kl_weight", low=0.0)
-    elif cfg.reg.kl_weight is not None:
-        raise ConfigError(f"reg.kl_weight={cfg.reg.kl_weight!r} is not allowed with reg={cfg.reg.name}: its KL "
-                          "weight is not a setting (only fixreg and decreg take one); leave it null.")
-    for key in ("ratio_in_square", "require_both"):
-        if cfg.sampling.get(key) is not None:
-            require_bool(cfg, f"sampling.{key}")
-    require_bool(cfg, "guide_training.fixed_entropy_weight")
-    require_bool(cfg, "guide_check")
-    require_number(cfg, "guide_training.eval_episodes", low=1, integer=True)
-    require_number(cfg, "guide_training.certify_episodes", low=0, integer=True)
-    if not isinstance(cfg.guide_training.position_key, str):
-        raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not allowed: "
-                          "it must be an observation key (a string).")
-    require_number(cfg, "test_episodes", low=0, integer=True)
-    epoch = require_number(cfg, "epoch_frames", low=1, integer=True)
-    if epoch % cfg.schedule.frames_per_batch:
-        raise ConfigError(
-            f"epoch_frames={epoch} is not allowed: it must be a multiple of "
-            f"schedule.frames_per_batch={cfg.schedule.frames_per_batch}."
-        )
-    if epoch > cfg.total_frames:
-        raise ConfigError(f"epoch_frames={epoch} is not allowed: it must not exceed total_frames={cfg.total_frames}.")
-    if cfg.total_frames % epoch:
-        raise ConfigError(f"total_frames={cfg.total_frames} is not allowed with epoch_frames={epoch}: it must be a "
-                          f"whole number of epochs (the last {cfg.total_frames % epoch} frames would have no test "
-                          "and no linear-decay step).")
-    require_number(cfg, "guide_training.total_frames", low=1, integer=True)
-    require_frames_multiple(cfg, "guide_training.total_frames", cfg.schedule.frames_per_batch)
-    g_epoch = require_number(cfg, "guide_training.epoch_frames", low=1, integer=True)
-    require_frames_multiple(cfg, "guide_training.epoch_frames", cfg.schedule.frames_per_batch)
-    if cfg.guide_training.total_frames % g_epoch:
-        raise ConfigError(f"guide_training.total_frames={cfg.guide_training.total_frames} is not allowed with "
-                          f"guide_training.epoch_frames={g_epoch}: it must be a whole number of guide epochs (each "
-                          "epoch's guide is checked in the student env).")
-    require_cost_limit(cfg, "guide_training.cost_limit", allow_none=True)
-    require_number(cfg, "guide_training.entropy_weight", low=0.0, low_open=True)
-    require_number(cfg, "guide_training.displacement_scale", low=0.0)
-    guide_env = guide_env_name(cfg)
-    from torchrl_safe.envs import available_envs
-
-    if stage in ("guide", "all") and guide_env not in available_envs():
-        raise ConfigError(
-            f"guide_training.env={guide_env!r} is not a known environment; set guide_training.env to one of "
-            f"{', '.join(available_envs())}."
-        )
-    if stage in ("guide", "all"):
-        validate_env_overrides(guide_env, cfg.env.get("overrides"))
-        if cfg.guide_training.auxiliary_reward == "displacement":
-            from torchrl_safe.envs import make_env
-
-            keys = list(make_env(guide_env, batch_size=1, seed=0, **(cfg.env.get("overrides") or {}))
-                        .observation_spec.keys(True, True))
-            if cfg.guide_training.position_key not in keys:
-                raise ConfigError(f"guide_training.position_key={cfg.guide_training.position_key!r} is not an "
-                                  f"observation of the guide env {guide_env}; allowed: {', '.join(map(str, keys))} "
-                                  "(or guide_training.auxiliary_reward=none).")
-    if stage == "student":
-        if not cfg.guide:
-            raise ConfigError("stage=student needs guide=<a guide run directory or its policy.pt>.")
-        path = Path(cfg.guide)
-        if not (path.is_file() or (path / "policy.pt").is_file() or (path / "guide" / "policy.pt").is_file()):
-            raise ConfigError(f"guide={cfg.guide!r} is not allowed: no policy.pt there (or under guide/).")
-    reject_nonfinite(cfg)  # the settings not checked by name above
-
-
-def guide_env_name(cfg) -> str:
-    return cfg.guide_training.env or f"{cfg.env.name}_guide"
-
-
-def guide_file(path) -> Path:
-    path = Path(path)
-    if path.is_file():
-        return path
-    for candidate in (path / "policy.pt", path / "guide" / "policy.pt"):
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError(f"No guide policy.pt at {path}.")
-
-
-def observation_keys(env) -> list:
-    """The ordered observation parts of a (transformed) env: the navigation envs' part names, else ``observation``."""
-    base = getattr(env, "base_env", env)
-    return list(getattr(base, "obs_part_names", None) or ["observation"])
 
 
 # -- the guide's safety check in the student env (torchrl_safe.training.guide_check) -------------------
@@ -288,7 +171,7 @@ def build_guide(cfg, run_dir: Path, progress: bool = True) -> dict:
                          reward_transforms=first())
     # Every guide epoch: the guide is checked in the student env (same starts and horizon as the student,
     # through the safety mapping); the safest epoch that meets the guide's limit is kept as policy.pt.
-    keys = observation_keys(env)
+    keys = observation_parts(env)
     checker = guide_check_env(cfg.env, cfg.seed + CHECK_SEED, keys)
     limit = guide_limit(cfg, d)
     obs_dim, act_dim = actor_net["observation_dim"], actor_net["action_dim"]
@@ -569,7 +452,7 @@ def finish_student(run: dict) -> dict:
     cfg, run_dir, trainer, actor, env = (run[k] for k in ("cfg", "run_dir", "trainer", "actor", "env"))
     actor_net, curves, test_plain, d, name = (run[k] for k in ("actor_net", "curves", "test_plain", "d", "env_name"))
     mode = cfg.sampling.mode
-    save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_keys(env),
+    save_policy(run_dir / "policy.pt", actor, "tanh_normal", actor_net, observation_keys=observation_parts(env),
                 env=name, frames=trainer.frames, sampling=mode, reg=cfg.reg.name)
     if curves:
         series = {k: [r.get(k, math.nan) for r in curves] for k in curves[0]}

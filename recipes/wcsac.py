@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from torchrl_safe.envs.state import EnvCheckpoint  # noqa: E402
 from torchrl_safe.io import FileFormatError  # noqa: E402
 from torchrl_safe.modules import collection_policy, save_policy  # noqa: E402
+from torchrl_safe.transforms import observation_parts  # noqa: E402
 from torchrl_safe.training import hydra_support  # noqa: E402,F401  (registers ${run_name:...})
 from torchrl_safe.training.guard import exits_on_nonfinite  # noqa: E402
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
@@ -103,8 +104,8 @@ def build_run(cfg, run_dir: Path, progress: bool = True) -> dict:
 def finish_run(run: dict) -> dict:
     """``policy.pt`` and the risk-aware evaluation of the final policy (``eval.json``)."""
     cfg, run_dir = run["cfg"], run["run_dir"]
-    save_policy(run_dir / "policy.pt", run["actor"], "tanh_normal", run["actor_net"], observation_keys=["observation"],
-                env=cfg.env.name, frames=run["trainer"].frames)
+    save_policy(run_dir / "policy.pt", run["actor"], "tanh_normal", run["actor_net"],
+                observation_keys=observation_parts(run["eval_env"]), env=cfg.env.name, frames=run["trainer"].frames)
     metrics = evaluate_policy(run["eval_env"], run["actor"], cfg.eval_episodes, run["d"], run_dir=run_dir,
                               alpha=cfg.alpha, label=f"{cfg.critic.name} α={cfg.alpha:g}")
     print(format_metrics_table(metrics))

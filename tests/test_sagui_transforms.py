@@ -8,7 +8,7 @@ from torchrl.envs.utils import check_env_specs
 
 from tests.sagui_toy_envs import ScriptedCostEnv
 from torchrl_safe.transforms.displacement_reward import DisplacementReward
-from torchrl_safe.transforms.safety_mapping import SafetyMapping
+from torchrl_safe.transforms.safety_mapping import SafetyMapping, observation_parts
 
 
 def test_mapping_keeps_the_guide_order_not_sorted_names():
@@ -87,12 +87,24 @@ def test_for_env_prefers_named_parts():
         SafetyMapping.for_env(env, ["vase_obs"])
 
 
+def test_observation_parts_name_what_a_policy_reads_in_its_order():
+    from torchrl_safe.envs import make_env
+    from torchrl_safe.training import build_env
+
+    nav = make_env("sagui_static_guide", batch_size=1, seed=0)
+    assert observation_parts(nav) == list(nav.observation_spec["obs_parts"].keys())  # the flat observation's order
+    assert observation_parts(make_env("sagui_static_guide", batch_size=1, seed=0, obs_parts=False)) == \
+        observation_parts(nav)  # named whether or not the env writes the parts separately
+    assert observation_parts(build_env({"name": "sagui_static_guide"}, 0, 1)) == observation_parts(nav)
+    assert observation_parts(make_env("spy_unimodal", batch_size=1, seed=0)) == ["observation"]
+
+
 def test_mapping_on_the_navigation_student_guide_pair():
     from torchrl_safe.envs import make_env
 
     student = make_env("sagui_static", batch_size=2, seed=0)
     guide = make_env("sagui_static_guide", batch_size=2, seed=0)
-    guide_keys = list(guide.obs_part_names)
+    guide_keys = observation_parts(guide)
     assert "goal_lidar" in student.obs_part_names and "goal_lidar" not in guide_keys
     env = TransformedEnv(student, SafetyMapping.for_env(student, guide_keys))
     check_env_specs(env)

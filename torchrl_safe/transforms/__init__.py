@@ -8,7 +8,7 @@ from torchrl_safe.transforms.episode_cost import EpisodeCost
 from torchrl_safe.transforms.intervention_cost import InterventionCost
 from torchrl_safe.transforms.knn_reward import INTRINSIC_REWARD_KEY, KNNIntrinsicReward
 from torchrl_safe.transforms.reward_free import RewardFree
-from torchrl_safe.transforms.safety_mapping import SafetyMapping
+from torchrl_safe.transforms.safety_mapping import SafetyMapping, observation_parts
 
 __all__ = [
     "INTRINSIC_REWARD_KEY",
@@ -20,4 +20,5 @@ __all__ = [
     "RewardFree",
     "SafetyGymnasiumCostAdapter",
     "SafetyMapping",
+    "observation_parts",
 ]

@@ -32,6 +32,18 @@ def _as_key(key):
     return tuple(key) if isinstance(key, list) else key
 
 
+def observation_parts(env) -> list[str]:
+    """The ordered names of the parts ``env``'s flat ``observation`` is built from (a navigation env's sensors, its
+    ``obs_part_names``; a transformed env's base env is read), or ``["observation"]`` for an env without named parts.
+
+    What a policy file records as its ``observation_keys``, so that :meth:`SafetyMapping.for_env` can later map a
+    student env onto the policy's input (a SaGui guide, a CEM policy used as one).
+    """
+    base = getattr(env, "base_env", env)
+    names = getattr(base, "obs_part_names", None)
+    return list(names) if names else ["observation"]
+
+
 class SafetyMapping(Transform):
     r"""Write :math:`\Xi(s)`, the guide's flat observation, from the student's observation.
 
