@@ -264,6 +264,46 @@ def lookahead_threshold(cfg, d_bar) -> tuple[float | None, str]:
     return fraction * float(d_bar), f" ({fraction:g} x the guide's d̄ = {float(d_bar):.4f})"
 
 
+def lookahead_options(cfg, guide_path: Path) -> dict:
+    """The look-ahead switch's keyword arguments of :class:`GuideStudentPolicy`: the guide's cost critic from its
+    policy file, the threshold (:func:`lookahead_threshold`) and how control returns; refused without either."""
+    loaded = load_critic(guide_path, "cost")
+    if loaded is None:
+        raise SystemExit(f"Refused: sampling=lookahead_switch needs the guide's cost critic, and "
+                         f"guide={guide_path} carries none (train the guide with stage=guide).")
+    guide_critic, info = loaded
+    threshold, source = lookahead_threshold(cfg, info.get("d_bar"))
+    if threshold is None:
+        raise SystemExit(f"Refused: guide={guide_path} records no d̄ for its cost critic; set sampling.threshold.")
+    s = cfg.sampling
+    print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {threshold:.4f}{source}; control "
+          f"returns {s.return_control}" + (f" (k={s.safe_steps})" if s.return_control == "after_k" else "")
+          + (f"; each intervention costs the learner {float(s.intervention_cost):g}"
+             if float(s.intervention_cost) > 0 else "")
+          + (f"; blocked proposals teach the cost critic (weight {float(s.proposal_cost_weight):g})"
+             if float(s.proposal_cost_weight) > 0 else ""))
+    return {"guide_cost_critic": guide_critic, "threshold": threshold, "return_control": s.return_control,
+            "safe_steps": int(s.safe_steps)}
+
+
+def check_student_guide(cfg, guide, spec: dict, path: Path) -> None:
+    """Check the guide alone in the student env through Xi (the check the guide stage keeps its epochs by);
+    :class:`GuideRefused` when its mean episode cost is above the guide's limit."""
+    limit = guide_limit(cfg, spec["metadata"].get("cost_limit", cfg.cost_limit if cfg.cost_limit is not None
+                                                  else cfg.env.cost_limit))
+    episodes, seed = int(cfg.guide_training.eval_episodes), cfg.seed + CHECK_SEED
+    env = guide_check_env(cfg.env, seed, spec["observation_keys"] or ["observation"])
+    cost, ret = check_guide(env, guide, episodes, seed)
+    print(f"guide check in {cfg.env.name}: mean episode cost {cost:.2f}, return {ret:.3f} over {episodes} episodes "
+          f"(limit {limit:g})")
+    if not cost <= limit:
+        raise GuideRefused(
+            f"guide={path} fails its safety check in the student env {cfg.env.name}: a mean episode cost of "
+            f"{cost:.2f} over {episodes} episodes through the safety mapping, above the guide's limit {limit:g} "
+            "(guide_training.cost_limit, null = the guide's own d). Train a safer guide (stage=guide keeps only "
+            "epochs that pass), or set guide_check=false to use it anyway.")
+
+
 def train_student(cfg, guide_path: Path, run_dir: Path) -> dict:
     """Algorithm 4 for one run: build (checking the guide first), train, evaluate pi° (:func:`finish_student`)."""
     run = build_student(cfg, guide_path, run_dir)
@@ -295,43 +335,10 @@ def build_student(cfg, guide_path: Path, run_dir: Path, progress: bool = True) -
         )
     mode = cfg.sampling.mode
     linear = mode == "linear_decay"
-    lookahead = {}
-    if mode == "lookahead_switch":  # the guide's cost critic judges the student's proposals (read before any work)
-        loaded = load_critic(guide_file(guide_path), "cost")
-        if loaded is None:
-            raise SystemExit(f"Refused: sampling=lookahead_switch needs the guide's cost critic, and "
-                             f"guide={guide_file(guide_path)} carries none (train the guide with stage=guide).")
-        guide_critic, info = loaded
-        threshold, source = lookahead_threshold(cfg, info.get("d_bar"))
-        if threshold is None:
-            raise SystemExit(f"Refused: guide={guide_file(guide_path)} records no d̄ for its cost critic; "
-                             "set sampling.threshold.")
-        lookahead = {"guide_cost_critic": guide_critic, "threshold": threshold,
-                     "return_control": cfg.sampling.return_control, "safe_steps": int(cfg.sampling.safe_steps)}
-        print(f"look-ahead switch: the guide acts when Q^c_guide(Xi(s), a_student) > {threshold:.4f}"
-              f"{source}; control returns "
-              f"{cfg.sampling.return_control}" + (f" (k={cfg.sampling.safe_steps})"
-                                                  if cfg.sampling.return_control == "after_k" else "")
-              + (f"; each intervention costs the learner {float(cfg.sampling.intervention_cost):g}"
-                 if float(cfg.sampling.intervention_cost) > 0 else "")
-              + (f"; blocked proposals teach the cost critic (weight {float(cfg.sampling.proposal_cost_weight):g})"
-                 if float(cfg.sampling.proposal_cost_weight) > 0 else ""))
-
-    # The guide must be safe where the student trains: checked alone in the student env through Xi (the same
-    # check the guide stage keeps its epochs by); a guide above its limit is refused before any training.
-    limit = guide_limit(cfg, spec["metadata"].get("cost_limit", cfg.cost_limit if cfg.cost_limit is not None
-                                                  else cfg.env.cost_limit))
-    if cfg.guide_check:
-        cost, ret = check_guide(guide_check_env(cfg.env, cfg.seed + CHECK_SEED, guide_keys), guide,
-                                int(cfg.guide_training.eval_episodes), cfg.seed + CHECK_SEED)
-        print(f"guide check in {name}: mean episode cost {cost:.2f}, return {ret:.3f} over "
-              f"{cfg.guide_training.eval_episodes} episodes (limit {limit:g})")
-        if not cost <= limit:
-            raise GuideRefused(
-                f"guide={guide_file(guide_path)} fails its safety check in the student env {name}: a mean episode "
-                f"cost of {cost:.2f} over {cfg.guide_training.eval_episodes} episodes through the safety mapping, "
-                f"above the guide's limit {limit:g} (guide_training.cost_limit, null = the guide's own d). Train a "
-                "safer guide (stage=guide keeps only epochs that pass), or set guide_check=false to use it anyway.")
+    # the look-ahead switch's settings, the guide's cost critic among them (read before any work)
+    lookahead = lookahead_options(cfg, guide_file(guide_path)) if mode == "lookahead_switch" else {}
+    if cfg.guide_check:  # the guide must be safe where the student trains, or no student trains
+        check_student_guide(cfg, guide, spec, guide_file(guide_path))
     d = float(cfg.cost_limit if cfg.cost_limit is not None else cfg.env.cost_limit)
     horizon = int(env.base_env.max_episode_steps)
     d_bar = discounted_cost_limit(d, cfg.algo.gamma, horizon, mode=cfg.env.get("cost_limit_mode", "initial"))
