@@ -22,7 +22,7 @@ run: $(STAMP)
 	$(PY) recipes/wcsac.py env=spy_unimodal algo=sac_lag critic=expected alpha=1.0 total_frames=10000 eval_episodes=1000
 
 test: $(STAMP)
-	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist worksteal
+	$(PY) -m pytest tests -n $(TEST_WORKERS) --dist worksteal --durations=20
 
 clean:
 	rm -rf $(VENV) outputs multirun
