@@ -2,6 +2,7 @@
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -34,16 +35,32 @@ def _table_rows(md: str, heading: str) -> dict:
 
 
 def test_table_3_1_end_to_end_and_resume(tmp_path):
+    """One off-policy row, one on-policy row and the random policy run for real through the Hydra multirun; the
+    report over all seven rows is then built in-process, the four rows not run holding copies of SAC's files (a
+    real run of each costs CI a recipe interpreter apiece and tests nothing the SAC run does not)."""
     sweep, report = tmp_path / "sweep", tmp_path / "report"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "table=3.1", "scale=test", "n_jobs=2",
            f"sweep_dir={sweep}", f"report_dir={report}"]
-    run = launch.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    run = launch.run(cmd + ["rows=[sac,cpo,random]"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    md = (report / "table_3_1.md").read_text()
+    part = (report / "table_3_1.md").read_text()
+    assert "COMPLETE: 3 of 3 runs finished" in part
+    assert _table_rows(part, "## Mean ± std over seeds").keys() == {"SAC", "CPO", "Random Policy"}
+    timing = json.loads((sweep / "cpo" / "seed0" / "timing.json").read_text())
+    assert timing[0]["finished"] and timing[0]["cpu_s"] > 0 and timing[0]["frames"] == 200
+
+    # The whole table: every row of the text, in its order, with the text's numbers beside ours.
+    for name in ("sac_lag", "wcsac_gs_0.9", "wcsac_gs_0.5", "wcsac_gs_0.1"):
+        (sweep / name / "seed0").mkdir(parents=True)
+        for f in ("eval.json", "episodes.pt", "timing.json"):
+            shutil.copy(sweep / "sac" / "seed0" / f, sweep / name / "seed0" / f)
+    full = _cfg(table="3.1", scale="test", sweep_dir=str(sweep), report_dir=str(report))
+    md = pt.aggregate(full, *pt.validate_config(full), sweep)
+    assert md == (report / "table_3_1.md").read_text()
     assert "COMPLETE: 7 of 7 runs finished" in md
     assert md.count(" here.") == sum(len(pt.CLAIMS[("3.1", r.name)]) for r in pt.TABLE_3_1.rows)
     main = _table_rows(md, "## Mean ± std over seeds")
-    assert list(main) == [r.label for r in pt.TABLE_3_1.rows]  # every row of the text, in its order
+    assert list(main) == [r.label for r in pt.TABLE_3_1.rows]
     for label, cells in main.items():
         assert cells[0] == "1" and len(cells) == 6  # n, then EC, C0.9, C0.5, C0.1, ER
         for cell in cells[1:]:
@@ -58,28 +75,27 @@ def test_table_3_1_end_to_end_and_resume(tmp_path):
     pooled = _table_rows(md, "## Pooled over the seeds")
     assert set(pooled) == set(main) and all(c[0] == "4" for c in pooled.values())  # 4 test episodes each
     assert (report / "table_3_1_costs.png").stat().st_size > 1000
-    timing = json.loads((sweep / "cpo" / "seed0" / "timing.json").read_text())
-    assert timing[0]["finished"] and timing[0]["cpu_s"] > 0 and timing[0]["frames"] == 200
 
-    # Re-running continues the sweep: finished runs are skipped, an interrupted one resumes from its checkpoint.
-    sac_lag = sweep / "sac_lag" / "seed0"
-    (sac_lag / "eval.json").unlink()
-    mtime = (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns
-    run = launch.run(cmd + ["rows=[sac,sac_lag]", "n_jobs=1"], capture_output=True, text=True, timeout=300,
-                     cwd=ROOT)
+    # Re-running continues the sweep: finished runs are skipped, an interrupted one resumes from its checkpoint
+    # (through Hydra's basic launcher, which runs the jobs in its own process: one interpreter fewer).
+    sac = sweep / "sac" / "seed0"
+    (sac / "eval.json").unlink()
+    mtime = (sweep / "cpo" / "seed0" / "eval.json").stat().st_mtime_ns
+    run = launch.run(cmd + ["rows=[cpo,sac]", "launcher=basic"], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert "[sac seed 0] finished before (eval.json): skipped" in run.stdout
-    assert "[sac_lag seed 0] resuming" in run.stdout and "resume=true" in run.stdout
-    assert (sac_lag / "eval.json").exists()
-    assert (sweep / "sac" / "seed0" / "eval.json").stat().st_mtime_ns == mtime
-    assert [a["resumed"] for a in json.loads((sac_lag / "timing.json").read_text())] == [False, True]
+    assert "[cpo seed 0] finished before (eval.json): skipped" in run.stdout
+    assert "[sac seed 0] resuming" in run.stdout and "resume=true" in run.stdout
+    assert (sac / "eval.json").exists()
+    assert (sweep / "cpo" / "seed0" / "eval.json").stat().st_mtime_ns == mtime
+    assert [a["resumed"] for a in json.loads((sac / "timing.json").read_text())] == [False, True]
 
     # A finished run counts only for the budget it was run at: the same sweep at another budget is refused up front
-    # (the check main() runs before it launches anything; in-process here).
-    other = _cfg(table="3.1", scale="test", sweep_dir=str(sweep), **{"scales.test.frames": 200})
+    # (the check main() runs before it launches anything; in-process here). The on-policy row and the random
+    # policy do not use the off-policy frames.
+    other = _cfg(table="3.1", scale="test", sweep_dir=str(sweep), rows=["sac", "cpo", "random"],
+                 **{"scales.test.frames": 200})
     stale = pt.stale_runs(other, *pt.validate_config(other), sweep)
-    assert len(stale) == 5  # the off-policy rows
-    assert "sac/seed0: ran with total_frames=150; this command has total_frames=200" in stale
+    assert stale == ["sac/seed0: ran with total_frames=150; this command has total_frames=200"]
 
 
 def test_run_commands_follow_the_table_and_scale():
