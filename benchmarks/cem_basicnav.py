@@ -305,21 +305,27 @@ def main(argv=None):
 
 def report(args, results, wall):
     d = results[0]["cost_limit"]
-    s0 = next((r["settings"] for r in results if r["algo"] in ("cem", "mepol")), results[0].get("settings", {}))
-    sc = next((r["settings"] for r in results if r["algo"] == "cem"), {})
-    multiplier = sc.get("multiplier") or "gradient"  # runs committed before the setting used eq 6.9's update
-    if multiplier == "pid":
-        multiplier += f" (Kp {sc.get('pid_kp'):g}, Ki = λω, Kd {sc.get('pid_kd'):g})"
+    algos = {r["algo"] for r in results}
     epochs = args.epochs or TEXT_EPOCHS[args.env]
+    s0 = next((r["settings"] for r in results if r["algo"] in ("cem", "mepol")), None)
+    head = (f"{args.env}: {args.seeds} seeds, {epochs} epochs (the text: {TEXT_EPOCHS[args.env]}) x {N_TRAJ} "
+            f"trajectories x T={(s0 or results[0].get('settings', {})).get('horizon')}")
+    if s0 is not None:  # CEM / MEPOL's settings, only where such runs are in the table
+        head += (f"; k={s0.get('k')}, δ={s0.get('kl_threshold')}, λπ={s0.get('lr_policy')}, "
+                 f"λω={s0.get('lr_safety')}, policy {s0.get('policy_hidden')}, cost units {s0.get('cost_units')}, "
+                 f"estimate {s0.get('cost_estimate')}, trust region {s0.get('trust_region')}, inputs normalised "
+                 f"{s0.get('normalize_inputs')}")
+    sc = next((r["settings"] for r in results if r["algo"] == "cem"), None)
+    if sc is not None:
+        multiplier = sc.get("multiplier") or "gradient"  # runs committed before the setting used eq 6.9's update
+        if multiplier == "pid":
+            multiplier += f" (Kp {sc.get('pid_kp'):g}, Ki = λω, Kd {sc.get('pid_kd'):g})"
+        head += f", CEM's ω update {multiplier}"
+    if algos & {"sac_lag_rf", "sac_lag_ir"}:
+        head += f"; SAC-Lag: same env steps, 1 update / {args.sac_update_ratio} steps"
+    head += f"; d = {d:g}; " + (f"wall {wall / 60:.1f} min" if wall is not None else "report only")
     lines = [
-        f"{args.env}: {args.seeds} seeds, {epochs} epochs (the text: {TEXT_EPOCHS[args.env]}) x "
-        f"{N_TRAJ} trajectories x T={s0.get('horizon')}; k={s0.get('k')}, δ={s0.get('kl_threshold')}, "
-        f"λπ={s0.get('lr_policy')}, λω={s0.get('lr_safety')}, policy {s0.get('policy_hidden')}, "
-        f"cost units {s0.get('cost_units')}, estimate {s0.get('cost_estimate')}, trust region "
-        f"{s0.get('trust_region')}, inputs normalised {s0.get('normalize_inputs')}, CEM's ω update {multiplier}; "
-        "SAC-Lag: same env steps, "
-        f"1 update / {args.sac_update_ratio} steps; d = {d:g}; "
-        + (f"wall {wall / 60:.1f} min" if wall is not None else "report only"),
+        head,
         "",
         "| method | runs | H last 10 | H final | EC last 10 | safe seeds | within d | ω last | safe cover |",
         "|---|---|---|---|---|---|---|---|---|",

@@ -64,6 +64,8 @@ def test_report_only_tabulates_the_committed_runs_when_out_is_gone(tmp_path, cap
     b.main(base + ["--report-only"])
     out = capsys.readouterr().out
     assert "| cem | 1 | -2.500 ± 0.000 | -1.500 ± 0.000 | 0.20 ± 0.00 | 1/1 |" in out and "report only" in out
+    head = next(ln for ln in out.splitlines() if ln.startswith("mountaincar: 1 seeds"))
+    assert "T=400; k=None" in head and "SAC-Lag" not in head  # no SAC-Lag runs in this table
     assert (tmp_path / "cem_mountaincar_e2_table.md").exists()
 
 
@@ -110,7 +112,11 @@ def test_sac_lag_seeds_train_as_one_group(tmp_path, capsys, monkeypatch):
     base = ["--env", "mountaincar", "--algos", "sac_lag_rf", "--epochs", "1", "--seeds", "2", "--final-trajectories",
             "2", "--results", str(tmp_path / "results"), "--out", str(tmp_path / "out")]
     b.main(base)
-    assert "group [0, 1]" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "group [0, 1]" in out
+    head = next(ln for ln in out.splitlines() if ln.startswith("mountaincar: 2 seeds"))
+    # the table's settings line names what these runs used, not CEM's settings of runs it does not hold
+    assert "SAC-Lag: same env steps, 1 update / 4 steps" in head and "None" not in head and "δ=" not in head
     args = b.parse(base)
     results = [json.loads(b.committed_path(args, "sac_lag_rf", s).read_text()) for s in (0, 1)]
     assert [r["group"] for r in results] == [[0, 1], [0, 1]] and [r["seed"] for r in results] == [0, 1]
