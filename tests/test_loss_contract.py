@@ -5,15 +5,12 @@ gives the default-key result, any leading batch shape gives the flattened result
 ``priority_weight``, ``td_error``, reductions, input checks, state dicts, plain torchrl networks and target updates.
 """
 
-import copy
-
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SoftUpdate
+from torchrl.modules import MLP, ValueOperator
 
 from torchrl_safe.modules import (
     build_gaussian_cost_critic,

@@ -8,7 +8,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from torchrl_safe.envs import make_env  # noqa: E402
-from torchrl_safe.envs.navigation.render import RenderingUnavailable, draw_layout, render_frame  # noqa: E402
+from torchrl_safe.envs.navigation.render import draw_layout  # noqa: E402
 
 
 @pytest.mark.parametrize("name", ["pointgoal", "carbutton", "sagui_semidynamic"])

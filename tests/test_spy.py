@@ -2,7 +2,6 @@ import math
 
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe.envs import SpyEnv, available_envs, make_env

@@ -1,7 +1,5 @@
 """GuideStudentPolicy inside a torchrl Collector: modes, the control-switch latch, resets, evaluation, log-probs."""
 
-import math
-
 import pytest
 import torch
 from tensordict import TensorDict

@@ -708,7 +708,6 @@ class KNNTrustRegion:
                 # one forward at the new parameters both checks the trust region and, if the
                 # step is kept, gives the next step's objective
                 after = self.loss_module(tensordict)
-                kl = after["kl"].item()
                 if self._valid(after):
                     kept = self._snapshot()
                     info["kept_steps"] += 1

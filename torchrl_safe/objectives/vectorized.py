@@ -46,12 +46,12 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from torchrl_safe.modules.quantile_network import EMBEDDING_ACTIVATIONS, cosine_table
+from torchrl_safe.modules.quantile_network import cosine_table
 from torchrl_safe.modules.risk import gaussian_cvar_coefficient
 from torchrl_safe.objectives.cost_critic import ExpectedCostLoss
 from torchrl_safe.objectives.gaussian_cost_critic import GaussianCostLoss
-from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss, random_width_fractions
-from torchrl_safe.objectives.wcsac import _DISTANCES, LOSS_KEYS, WCSACLoss
+from torchrl_safe.objectives.quantile_cost_critic import QuantileCostLoss
+from torchrl_safe.objectives.wcsac import _DISTANCES, WCSACLoss
 
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
@@ -404,7 +404,6 @@ class VectorizedWCSAC(nn.Module):
 
     # -- the losses ------------------------------------------------------------------------------
     def _batch(self, td):
-        k = self._keys
         S = self.num_runs
         param = self.params[0]
         if isinstance(td, tuple):  # the entries of in_keys, each [S, B, ...]

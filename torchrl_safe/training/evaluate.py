@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_safe.envs import make_env

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 
-import torch
 from tensordict import TensorDictBase
 from torchrl.envs.transforms import Transform
 
