@@ -37,6 +37,10 @@ the file that gets committed; ``<tag>`` is ``e<epochs>``, with a hash of ``--set
 whose copy exists is not rerun (its launch arguments are checked against the copy's; delete the copy to
 rerun it), so a benchmark longer than a session goes on in the next one from its finished runs even when
 ``--out`` is gone; an interrupted run resumes from its checkpoint in ``--out`` (every 10 epochs). The
+``--extend-from DIR`` (an earlier ``--out``) continues the finished runs there, launched with fewer epochs but
+otherwise the same arguments, to this launch's epochs instead of training them again from the start: each run's
+directory is copied (its checkpoint is at its last epoch; the resume is exact, so the result is the run a launch at
+these epochs gives, less the epochs' wall times; ``tests/test_cem_benchmark.py``). The
 markdown table and the figures of H and EC per epoch with d go to ``benchmarks/results/cem_<env>_table.md``
 and ``cem_<env>.png`` at the text's epochs and defaults, else to ``cem_<env>_<tag>_table.md`` / ``.png``.
 """
@@ -49,6 +53,7 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
+import shutil
 import statistics
 import sys
 import time
@@ -140,6 +145,36 @@ def finished(args, algo: str, seed: int, run_dir: Path) -> dict | None:
     return kept
 
 
+_LENGTH_KEYS = ("epochs=", "total_frames=", "schedule.checkpoint_every=")  # what --extend-from may change
+
+
+def extend(args, algo: str, seed: int, run_dir: Path) -> bool:
+    """Start ``run_dir`` from the finished run of ``algo`` / ``seed`` in ``--extend-from`` (copied, but for its
+    result files) when ``run_dir`` does not exist yet; returns whether it did. A source launched with other
+    arguments than this launch's, epochs and frames aside, or with as many epochs, is refused."""
+    src = Path(args.extend_from) / args.env / run_dir.name if args.extend_from else None
+    if src is None or run_dir.exists() or not (src / "result.json").exists() or not (src / "checkpoint.pt").exists():
+        return False
+
+    def shape(launch):
+        return [o for o in launch if not o.startswith(_LENGTH_KEYS + ("resume=",))]
+
+    def epochs_of(launch):
+        return next(int(o.split("=", 1)[1]) for o in launch if o.startswith("epochs="))
+
+    older, launch = json.loads((src / "result.json").read_text())["launch"], launch_of(args, algo, seed)
+    if shape(older) != shape(launch):
+        raise SystemExit(f"--extend-from: {src} was launched with {older}; this launch is {launch}: only the epochs "
+                         "may differ.")
+    if epochs_of(older) >= epochs_of(launch):
+        raise SystemExit(f"--extend-from: {src} ran {epochs_of(older)} epochs, not fewer than this launch's "
+                         f"{epochs_of(launch)}.")
+    shutil.copytree(src, run_dir, ignore=shutil.ignore_patterns("result.json", "final.json"))
+    print(f"  {algo} seed {seed}: continuing {src} (epochs={epochs_of(older)}) to epochs={epochs_of(launch)}",
+          flush=True)
+    return True
+
+
 def resolved(args, algo: str, seed: int, run_dir: Path) -> dict:
     """The run's recipe settings (``resolve_config``), resuming where ``run_dir`` holds a checkpoint."""
     import torch
@@ -181,6 +216,8 @@ def run_one(job) -> list[dict]:
     dirs = [Path(d) for d in dirs]
     out = [(s, d, finished(args, algo, s, d)) for s, d in zip(seeds, dirs)]
     todo = [(s, d) for s, d, r in out if r is None]
+    for s, d in todo:
+        extend(args, algo, s, d)
     resumes = {(d / "checkpoint.pt").exists() for _, d in todo}
     if len(todo) > 1 and len(resumes) > 1:  # some started alone in an earlier launch: each goes on alone
         return [r for s, d, r in out if r is not None] + [x for s, d in todo for x in run_one((args, algo, [s], [d]))]
@@ -260,6 +297,9 @@ def parse(argv=None):
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", default="outputs/benchmarks/cem")
     parser.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
+    parser.add_argument("--extend-from", default=None,
+                        help="an earlier --out whose finished runs (fewer epochs, the same arguments otherwise) "
+                             "are continued to --epochs rather than trained again")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.jobs < 1 or args.sac_update_ratio < 1 or args.sac_envs < 1:
         parser.error("--seeds, --jobs, --sac-update-ratio and --sac-envs must be >= 1")

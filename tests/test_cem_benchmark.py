@@ -127,3 +127,42 @@ def test_sac_lag_seeds_train_as_one_group(tmp_path, capsys, monkeypatch):
                                                   for s in (0, 1)]))
     assert rs == results  # both finished: read back (seed 1 from its committed copy), nothing retrained
     assert b.parse(base + ["--no-group"]).group is False
+
+
+def test_extend_from_continues_finished_runs_to_the_same_result_as_a_longer_launch(tmp_path, monkeypatch):
+    """--extend-from copies a finished shorter run and resumes it: its result is the longer launch's, bit for bit;
+    a source launched with other arguments, or as long, is refused."""
+    b = bench()
+    full = b.overrides_for
+    small = {"num_trajectories": "3", "horizon": "60", "checkpoint_every": "1", "algo.k": "3",
+             "algo.value_steps": "2"}
+
+    def shrunk(*a, **k):  # 3 trajectories of 60 steps per epoch, a checkpoint every epoch
+        kept = [o for o in full(*a, **k) if o.split("=")[0] not in small]
+        return kept + [f"{key}={value}" for key, value in small.items()]
+
+    monkeypatch.setattr(b, "overrides_for", shrunk)
+    common = ["--env", "mountaincar", "--algos", "cem", "--seeds", "1", "--policy-hidden", "8",
+              "--final-trajectories", "2"]
+
+    def launch(name, epochs, *extra):
+        b.main(common + ["--epochs", str(epochs), "--out", str(tmp_path / name), "--results",
+                         str(tmp_path / f"results_{name}"), *extra])
+        args = b.parse(common + ["--epochs", str(epochs), "--results", str(tmp_path / f"results_{name}")])
+        return json.loads(b.committed_path(args, "cem", 0).read_text())
+
+    def curve(result):  # the per-epoch history, less how long each epoch took
+        return [{k: v for k, v in e.items() if k != "epoch_seconds"} for e in result["history"]]
+
+    short = launch("short", 1)
+    extended = launch("extended", 2, "--extend-from", str(tmp_path / "short"))
+    fresh = launch("fresh", 2)
+    assert len(curve(short)) == 1 and curve(extended) == curve(fresh) and len(curve(fresh)) == 2
+    assert curve(extended)[0] == curve(short)[0]
+    assert extended["launch"] == fresh["launch"]
+    assert (extended["entropy"], extended["episode_cost"]) == (fresh["entropy"], fresh["episode_cost"])
+    with pytest.raises(SystemExit, match="not fewer than"):
+        launch("again", 1, "--extend-from", str(tmp_path / "short"))
+    with pytest.raises(SystemExit, match="only the epochs may differ"):
+        b.main(common[:-1] + ["3", "--epochs", "2", "--out", str(tmp_path / "other"), "--results",
+                              str(tmp_path / "results_other"), "--extend-from", str(tmp_path / "short")])
