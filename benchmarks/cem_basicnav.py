@@ -37,10 +37,10 @@ the file that gets committed; ``<tag>`` is ``e<epochs>``, with a hash of ``--set
 whose copy exists is not rerun (its launch arguments are checked against the copy's; delete the copy to
 rerun it), so a benchmark longer than a session goes on in the next one from its finished runs even when
 ``--out`` is gone; an interrupted run resumes from its checkpoint in ``--out`` (every 10 epochs). The
-``--extend-from DIR`` (an earlier ``--out``) continues the finished runs there, launched with fewer epochs but
-otherwise the same arguments, to this launch's epochs instead of training them again from the start: each run's
-directory is copied (its checkpoint is at its last epoch; the resume is exact, so the result is the run a launch at
-these epochs gives, less the epochs' wall times; ``tests/test_cem_benchmark.py``). The
+``--extend-from DIR`` (an earlier ``--out``; CEM and MEPOL only) continues the finished runs there, launched with
+fewer epochs but otherwise the same arguments, to this launch's epochs instead of training them again from the
+start: each run's directory is copied (its checkpoint is at its last epoch; the resume is exact, so the result is
+the run a launch at these epochs gives, less the epochs' wall times; ``tests/test_cem_benchmark.py``). The
 markdown table and the figures of H and EC per epoch with d go to ``benchmarks/results/cem_<env>_table.md``
 and ``cem_<env>.png`` at the text's epochs and defaults, else to ``cem_<env>_<tag>_table.md`` / ``.png``.
 """
@@ -298,11 +298,14 @@ def parse(argv=None):
     parser.add_argument("--out", default="outputs/benchmarks/cem")
     parser.add_argument("--results", default=str(ROOT / "benchmarks" / "results"))
     parser.add_argument("--extend-from", default=None,
-                        help="an earlier --out whose finished runs (fewer epochs, the same arguments otherwise) "
-                             "are continued to --epochs rather than trained again")
+                        help="an earlier --out whose finished CEM / MEPOL runs (fewer epochs, the same arguments "
+                             "otherwise) are continued to --epochs rather than trained again")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.jobs < 1 or args.sac_update_ratio < 1 or args.sac_envs < 1:
         parser.error("--seeds, --jobs, --sac-update-ratio and --sac-envs must be >= 1")
+    if args.extend_from and set(args.algos) - {"cem", "mepol"}:
+        parser.error(f"--extend-from continues CEM and MEPOL runs only (not yet tested for the SAC-Lag baselines); "
+                     f"--algos has {sorted(set(args.algos) - {'cem', 'mepol'})}")
     return args
 
 

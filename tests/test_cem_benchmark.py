@@ -161,6 +161,8 @@ def test_extend_from_continues_finished_runs_to_the_same_result_as_a_longer_laun
     assert curve(extended)[0] == curve(short)[0]
     assert extended["launch"] == fresh["launch"]
     assert (extended["entropy"], extended["episode_cost"]) == (fresh["entropy"], fresh["episode_cost"])
+    with pytest.raises(SystemExit):  # SAC-Lag runs are not extended (parse refuses, before any work)
+        b.parse(common + ["--algos", "sac_lag_rf", "--extend-from", str(tmp_path / "short")])
     with pytest.raises(SystemExit, match="not fewer than"):
         launch("again", 1, "--extend-from", str(tmp_path / "short"))
     with pytest.raises(SystemExit, match="only the epochs may differ"):
