@@ -4,6 +4,7 @@
     python recipes/cem.py env=mountaincar algo=mepol         # MEPOL: no cost term
     python recipes/cem.py env=basicnav algo=sac_lag_rf       # SAC-Lag with r = 0 (Table 6.2)
     python recipes/cem.py env=basicnav algo=sac_lag_ir       # SAC-Lag on the k-NN intrinsic reward
+    python recipes/cem.py env=basicnav algo=sac_lag_ir algo.intrinsic_source=batch   # its neighbour in the batch
     python recipes/cem.py env=basicnav epochs=20 num_trajectories=8 horizon=400   # a short run
     python recipes/cem.py env=mountaincar algo=sac_lag_ir seeds=[0,1,2]   # 3 SAC-Lag runs, one process
     python recipes/cem.py ... resume=true                    # continue a killed run
@@ -32,7 +33,7 @@ from omegaconf import DictConfig
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
-from torchrl.envs import Compose, TransformedEnv  # noqa: E402
+from torchrl.envs import Compose, RenameTransform, TransformedEnv  # noqa: E402
 from torchrl.modules import MLP, ValueOperator  # noqa: E402
 from torchrl.objectives.utils import ValueEstimators  # noqa: E402
 
@@ -69,7 +70,8 @@ from torchrl_safe.training.cem_config import ON_POLICY, SAC_LAG, resolve_config 
 from torchrl_safe.training.run_settings import check_run_settings, restore_hydra_files  # noqa: E402
 from torchrl_safe.training.vectorized import run_configs, validate_seeds, write_run_files  # noqa: E402
 from torchrl_safe.training.schema import validate_known_keys  # noqa: E402
-from torchrl_safe.transforms import KNNIntrinsicReward, ObservationBoundsNorm, RewardFree, observation_parts  # noqa: E402
+from torchrl_safe.transforms import (KNN_STATE_KEY, BatchKNNReward, KNNIntrinsicReward, ObservationBoundsNorm,  # noqa: E402
+                                     RewardFree, observation_parts)
 from torchrl_safe.transforms.bounds_norm import first_linear, fold_into_linear  # noqa: E402
 
 # -- shared pieces ---------------------------------------------------------------------------
@@ -212,17 +214,31 @@ def run_on_policy(cfg: dict, run_dir: Path) -> dict:
 
 # -- SAC-Lag-RF / SAC-Lag-IR -----------------------------------------------------------------------
 def sac_lag_transforms(cfg: dict, norm: ObservationBoundsNorm | None, blocks: int = 1) -> list:
-    """The env transforms of a SAC-Lag variant: r = 0, the k-NN intrinsic reward (SAC-Lag-IR; ``blocks``: one
-    memory per run of a group's shared env) and the input normalisation (the actor's and critics' input)."""
+    """The env transforms of a SAC-Lag variant: r = 0, the k-NN intrinsic reward (SAC-Lag-IR with
+    ``intrinsic_source=window``; ``blocks``: one memory per run of a group's shared env) or, with ``batch``, a copy of
+    the particles in env units for the replay's :class:`BatchKNNReward`, and the input normalisation (the actor's and
+    critics' input)."""
     algo = cfg["algo"]
     extra = [RewardFree()]
-    if algo["name"] == "sac_lag_ir":
+    if algo["name"] == "sac_lag_ir" and algo["intrinsic_source"] == "batch":
+        # scored when sampled (batch_intrinsic_reward); the particles kept in env units beside the normalised input
+        extra.append(RenameTransform([algo["particle_key"]], [KNN_STATE_KEY], create_copy=True))
+    elif algo["name"] == "sac_lag_ir":
         extra.append(KNNIntrinsicReward(algo["particle_key"], k=algo["intrinsic_k"], window=algo["intrinsic_window"],
                                         features=algo.get("features"), add_to_reward=True,
                                         scale=algo["intrinsic_scale"], blocks=blocks))
     if norm is not None:
         extra.append(norm.clone())
     return extra
+
+
+def batch_intrinsic_reward(cfg: dict) -> BatchKNNReward | None:
+    """SAC-Lag-IR with ``algo.intrinsic_source=batch``: the replay transform adding each sampled batch's k-NN bonus."""
+    algo = cfg["algo"]
+    if algo["name"] != "sac_lag_ir" or algo["intrinsic_source"] != "batch":
+        return None
+    return BatchKNNReward(KNN_STATE_KEY, k=algo["intrinsic_k"], features=algo.get("features"),
+                          scale=algo["intrinsic_scale"])
 
 
 def build_sac_lag(cfg: dict, run_dir: Path) -> dict:
@@ -254,11 +270,13 @@ def build_sac_lag(cfg: dict, run_dir: Path) -> dict:
         eval_seed.history.append({"frames": trainer.frames, **out})
         return out
 
+    replay = build_replay(cfg["schedule"]["buffer_size"], cfg["schedule"]["batch_size"])
+    if (bonus := batch_intrinsic_reward(cfg)) is not None:
+        replay.append_transform(bonus)
     trainer = OffPolicyTrainer(
         make_env=make, policy=collection_policy(actor), loss=loss, optimizer=build_optimizer(loss, algo["lr"]),
         target_updater=build_target_updater(loss, algo["tau"]),
-        replay=build_replay(cfg["schedule"]["buffer_size"], cfg["schedule"]["batch_size"]),
-        schedule=schedule, run_dir=str(run_dir), seed=cfg["seed"],
+        replay=replay, schedule=schedule, run_dir=str(run_dir), seed=cfg["seed"],
         logger=RunLogger(run_dir, backend=cfg["logger"]["backend"], experiment="cem",
                          project=cfg["logger"].get("project", "torchrl-safe"), resume_frames=resume_frames),
         evaluate=evaluate, eval_episodes=cfg["num_trajectories"], extra_state={"eval_seed": eval_seed},

@@ -171,6 +171,10 @@ CASES = [
     ("cem", [*CEM_SMALL, "algo=sac_lag_rf", "total_frames=1050"], "total_frames=1050 is not allowed: it must be a "
                                                                    "multiple of schedule.frames_per_batch=100"),
     ("cem", [*CEM_SMALL, "algo=sac_lag_ir", "algo.intrinsic_k=0"], "algo.intrinsic_k=0 is not allowed"),
+    ("cem", [*CEM_SMALL, "algo=sac_lag_ir", "algo.intrinsic_source=buffer"],
+     "algo.intrinsic_source='buffer' is not allowed; allowed: window, batch"),
+    ("cem", [*CEM_SMALL, "algo=sac_lag_ir", "algo.intrinsic_source=batch", "algo.intrinsic_k=32"],
+     "algo.intrinsic_k=32 is not allowed with algo.intrinsic_source=batch and schedule.batch_size=32"),
     ("evaluate", ["num_envs=0"], "num_envs=0 is not allowed: it must lie in [1, inf]"),
     ("evaluate", ["num_envs=1.5"], "num_envs=1.5 is not allowed: it must be an integer or null"),
     ("evaluate", ["episodes=0"], "episodes=0 is not allowed"),

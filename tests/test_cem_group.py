@@ -66,6 +66,18 @@ def test_each_run_of_a_group_is_the_run_its_seed_gives_alone_and_a_killed_group_
         _same(runs[seed], run)
 
 
+def test_a_group_with_the_batch_intrinsic_reward_runs_as_its_seeds_alone(tmp_path):
+    """algo.intrinsic_source=batch: the bonus is added by each run's replay when it samples, so the group reads each
+    run's own sample (not the direct storage read of plain replays) and run 0 is still the run seed=0 gives alone."""
+    args = ["env=mountaincar", "algo=sac_lag_ir", "algo.intrinsic_source=batch", "algo.intrinsic_k=3", *SMALL,
+            "schedule.checkpoint_every=0"]
+    _run([*args, "seeds=[3,0]", f"hydra.run.dir={tmp_path / 'group'}"])
+    _run([*args, "seed=0", f"hydra.run.dir={tmp_path / 'single'}"])
+    runs = group_run_dirs(tmp_path / "group")
+    _same(tmp_path / "single", runs[0])
+    assert csv_rows(runs[0] / "progress.csv")[-1] != csv_rows(runs[3] / "progress.csv")[-1]
+
+
 def test_seeds_are_for_the_sac_lag_variants(tmp_path):
     out = _run(["env=mountaincar", "algo=cem", "seeds=[0,1]", f"hydra.run.dir={tmp_path}"], expect=1)
     assert "seeds=[0, 1] is not allowed with algo=cem" in out.stderr and "-m seed=" in out.stderr

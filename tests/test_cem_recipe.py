@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from recipes.cem import resolve_config, run_exploration  # noqa: E402
+from recipes.cem import build_sac_lag, finish_sac_lag, resolve_config, run_exploration  # noqa: E402
 from torchrl_safe.envs import make_env  # noqa: E402
 from torchrl_safe.exploration import coverage, density_view  # noqa: E402
 from torchrl_safe.modules import load_policy  # noqa: E402
@@ -70,6 +70,32 @@ def test_sac_lag_ir_runs(tmp_path):
     with open(tmp_path / "progress.csv") as f:
         rows = list(csv.DictReader(f))
     assert any(r.get("eval/entropy") not in (None, "", "nan") for r in rows)
+
+
+def test_sac_lag_ir_batch_source_scores_sampled_batches_in_env_units(tmp_path):
+    """algo.intrinsic_source=batch (Seo et al.'s form): the env stores r = 0 and the raw states; every sampled batch
+    gets ln(1 + its k-th nearest other row), computed in env units although the actor reads MountainCar's
+    observation normalised in place."""
+    cfg = _cfg("env=mountaincar", "algo=sac_lag_ir", "algo.intrinsic_source=batch", "algo.intrinsic_k=3",
+               "epochs=2", "horizon=50", "num_trajectories=2", "network.hidden_sizes=[8]",
+               "schedule.frames_per_batch=50", "schedule.updates_per_batch=2", "schedule.batch_size=16",
+               "schedule.init_random_frames=50", "schedule.update_after=50", "schedule.checkpoint_every=0",
+               "algo.eval_every_epochs=1", "logger.backend=none")
+    run = build_sac_lag(cfg, tmp_path)
+    run["trainer"].train()
+    assert finish_sac_lag(run)["frames"] == 100
+    replay = run["trainer"].replay
+    stored = replay._storage[:len(replay)]
+    assert torch.equal(stored["next", "reward"], torch.zeros_like(stored["next", "reward"]))
+    loc, scale = run["norm"].loc_scale()
+    raw = stored["next", "knn_state"]
+    assert torch.allclose(loc + scale * stored["next", "observation"], raw, atol=1e-5)
+    assert raw[:, 1].abs().max() <= 0.07 + 1e-6 < stored["next", "observation"][:, 1].abs().max()
+    batch = replay.sample()
+    x = batch["next", "knn_state"]
+    kth = torch.cdist(x, x).sort(-1).values[:, 3]  # column 0: the row itself
+    assert torch.allclose(batch["next", "reward"].squeeze(-1), torch.log1p(kth), atol=1e-5)
+    assert (batch["next", "reward"] > 0).any()
 
 
 def test_coverage_counts_safe_cells_and_unsafe_visits():

@@ -7,7 +7,9 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_safe.envs import make_env
-from torchrl_safe.transforms import EpisodeCost, KNNIntrinsicReward, RewardFree
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_safe.transforms import BatchKNNReward, EpisodeCost, KNNIntrinsicReward, RewardFree
 
 torch.set_num_threads(1)  # the CI machine has 2 shared cores
 
@@ -113,3 +115,69 @@ def test_blocks_bad_settings():
         KNNIntrinsicReward(blocks=0)
     with pytest.raises(ValueError, match="equal blocks"):
         KNNIntrinsicReward(k=1, window=4, blocks=2).score(torch.zeros(3, 2))
+
+
+def _brute_kth_other(x: torch.Tensor, k: int) -> torch.Tensor:
+    """The k-th smallest distance from each row to the other rows, by sorting every pair (no cdist, no topk)."""
+    out = []
+    for i in range(x.shape[0]):
+        d = sorted(math.dist(x[i].tolist(), x[j].tolist()) for j in range(x.shape[0]) if j != i)
+        out.append(d[k - 1])
+    return torch.tensor(out)
+
+
+def test_batch_reward_is_log_distance_to_kth_other_row_of_the_batch():
+    torch.manual_seed(0)
+    x = torch.randn(9, 3)
+    x[4] = x[2]  # a duplicate: its nearest other row is at distance 0, not itself
+    t = BatchKNNReward("pos", k=2)
+    td = TensorDict({"next": {"pos": x, "reward": torch.full((9, 1), 0.5)}}, [9])
+    t(td)
+    expected = torch.log1p(_brute_kth_other(x, 2)).unsqueeze(-1)
+    assert torch.allclose(td["next", "intrinsic_reward"], expected, atol=1e-6)
+    assert torch.allclose(td["next", "reward"], 0.5 + expected, atol=1e-6)
+    assert _brute_kth_other(x, 1)[2] == 0.0 and td["next", "intrinsic_reward"][2] > 0  # k=2 skips the twin
+    # features and scale; no reward change without add_to_reward
+    t2 = BatchKNNReward("pos", k=1, features=[0], add_to_reward=False)
+    td2 = TensorDict({"next": {"pos": x, "reward": torch.zeros(9, 1)}}, [9])
+    t2(td2)
+    assert torch.allclose(td2["next", "intrinsic_reward"][:, 0], torch.log1p(_brute_kth_other(x[:, :1], 1)), atol=1e-6)
+    assert torch.equal(td2["next", "reward"], torch.zeros(9, 1))
+
+
+def test_batch_reward_scores_each_leading_row_among_itself():
+    """A [S, B] batch (one row of B per run): run s's bonuses are those of its B rows alone."""
+    torch.manual_seed(1)
+    x = torch.randn(3, 6, 2)
+    t = BatchKNNReward("pos", k=3, scale=2.0)
+    td = TensorDict({"next": {"pos": x, "reward": torch.zeros(3, 6, 1)}}, [3, 6])
+    t(td)
+    for s in range(3):
+        alone = TensorDict({"next": {"pos": x[s], "reward": torch.zeros(6, 1)}}, [6])
+        t(alone)
+        assert torch.allclose(td["next", "reward"][s], alone["next", "reward"], atol=1e-6)
+    assert torch.allclose(td["next", "reward"], 2.0 * td["next", "intrinsic_reward"])
+
+
+def test_batch_reward_in_a_replay_buffer_changes_samples_not_the_storage():
+    torch.manual_seed(2)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=16)
+    rb.append_transform(BatchKNNReward("pos", k=4))
+    data = TensorDict({"next": {"pos": torch.randn(50, 2), "reward": torch.zeros(50, 1)}}, [50])
+    rb.extend(data)
+    batch = rb.sample()
+    assert batch.batch_size == (16,) and (batch["next", "reward"] > 0).all()
+    expected = torch.log1p(_brute_kth_other(batch["next", "pos"], 4)).unsqueeze(-1)
+    assert torch.allclose(batch["next", "reward"], expected, atol=1e-6)
+    assert torch.equal(rb._storage[:50]["next", "reward"], torch.zeros(50, 1))  # stored rewards untouched
+
+
+def test_batch_reward_bad_settings():
+    with pytest.raises(ValueError, match="k=0"):
+        BatchKNNReward(k=0)
+    td = TensorDict({"next": {"observation": torch.zeros(3, 2), "reward": torch.zeros(3, 1)}}, [3])
+    with pytest.raises(ValueError, match="batch of 3 rows has no 3-th nearest"):
+        BatchKNNReward(k=3)(td)
+    env = TransformedEnv(make_env("basicnav", batch_size=1), BatchKNNReward("agent_pos", k=1))
+    with pytest.raises(RuntimeError, match="replay-buffer transform"):
+        env.rollout(2)

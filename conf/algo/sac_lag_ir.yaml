@@ -16,7 +16,10 @@ algo:
   normalize_inputs: true      # actor and critics read the observation mapped from the env's bounds onto [-1, 1]
   eval_every_epochs: 10
   intrinsic_k: 10             # the k-th neighbour of the intrinsic reward
-  intrinsic_window: 10000     # recent states remembered
+  intrinsic_source: window    # where the neighbour comes from: window (the recent states, scored when collected)
+                              # | batch (the other rows of each sampled batch, scored when sampled: Seo et al.'s
+                              # off-policy form, which the text cites; needs intrinsic_k < schedule.batch_size)
+  intrinsic_window: 10000     # recent states remembered (intrinsic_source=window)
   intrinsic_scale: 1.0
 network:
   hidden_sizes: [32, 32]

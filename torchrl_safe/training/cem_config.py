@@ -142,7 +142,13 @@ def resolve_config(cfg) -> dict:
         validate_critic(plain)
         validate_network(plain)
         if algo_name == "sac_lag_ir":
-            require_number(plain, "algo.intrinsic_k", low=1, integer=True)
+            k = require_number(plain, "algo.intrinsic_k", low=1, integer=True)
+            if require_choice(plain, "algo.intrinsic_source", ("window", "batch")) == "batch":
+                batch = plain["schedule"]["batch_size"]
+                if isinstance(batch, int) and k >= batch:
+                    raise ConfigError(f"algo.intrinsic_k={k} is not allowed with algo.intrinsic_source=batch and "
+                                      f"schedule.batch_size={batch}: the neighbour is the k-th nearest of the batch's "
+                                      f"other {batch - 1} rows; use intrinsic_k < batch_size.")
             require_number(plain, "algo.intrinsic_window", low=1, integer=True)
             require_number(plain, "algo.intrinsic_scale", low=0.0)
         if plain.get("total_frames") is None:

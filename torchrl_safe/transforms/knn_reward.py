@@ -3,12 +3,20 @@ r"""A k-NN state-entropy intrinsic reward (SAC-Lag-IR's reward, section 6.4.1).
 .. math::
     r^{\mathrm{int}}_t = \ln\big(\|s_{t+1} - s_{t+1}^{k\text{-NN}}\|_2 + 1\big)
 
-where :math:`s^{k\text{-NN}}` is the k-th nearest neighbour of the new state among a window
-of the most recent states (a FIFO memory shared by the env's worlds, after Seo et al.
-2021; with ``blocks`` each block of worlds has its own, for the runs of a vectorized group).
-States far from what was visited recently earn more. The memory holds the states
-seen before the current step, so a state never finds itself; with fewer than ``k`` states
-remembered, the farthest remembered one is used, and an empty memory gives 0.
+The text gives the formula and says the reward is "inspired by the off-policy version" of Seo et al.
+(2021), not which set of states the neighbour is drawn from. Two readings, one class each:
+
+* :class:`KNNIntrinsicReward` (an env transform, the library's default): :math:`s^{k\text{-NN}}` is the
+  k-th nearest neighbour of the new state among a window of the most recent states (a FIFO memory
+  shared by the env's worlds; with ``blocks`` each block of worlds has its own, for the runs of a
+  vectorized group), scored once when the step is collected and stored with the transition. States far
+  from what was visited recently earn more. The memory holds the states seen before the current step,
+  so a state never finds itself; with fewer than ``k`` states remembered, the farthest remembered one is
+  used, and an empty memory gives 0.
+* :class:`BatchKNNReward` (a replay-buffer transform, Seo et al.'s off-policy form): the neighbour is
+  drawn from the other rows of each sampled minibatch, and the reward is computed afresh every time a
+  transition is sampled, so it follows the replay's current spread of states rather than the recent
+  visits. Hand-written: torchrl has neither form.
 """
 
 from __future__ import annotations
@@ -21,6 +29,9 @@ from torchrl.envs.transforms import Transform
 from torchrl_safe.estimators.knn import FeatureSelector, select_features
 
 INTRINSIC_REWARD_KEY = "intrinsic_reward"
+KNN_STATE_KEY = "knn_state"
+"""Where an env keeps the states :class:`BatchKNNReward` scores, in env units, when the policy's input is normalised
+in place (``recipes/cem.py`` copies the particle entry there)."""
 
 
 class KNNIntrinsicReward(Transform):
@@ -180,3 +191,66 @@ class KNNIntrinsicReward(Transform):
             shape=(*observation_spec.shape, 1), dtype=torch.float32, device=observation_spec.device
         )
         return observation_spec
+
+
+class BatchKNNReward(Transform):
+    """A replay-buffer transform: each sampled transition's reward gains :math:`\\ln(\\|s'_i - s'^{kNN}_i\\|_2 + 1)`,
+    :math:`s'^{kNN}_i` the k-th nearest of the *other* next states of the same sampled batch (Seo et al. 2021's
+    off-policy form; see the module docstring).
+
+    Use it as ``TensorDictReplayBuffer(..., transform=BatchKNNReward(...))`` (or ``rb.append_transform``): the
+    storage keeps the env's reward; every :meth:`~torchrl.data.ReplayBuffer.sample` gets the bonus of its own batch.
+
+    Args:
+        in_key: the state entry, read at ``("next", in_key)`` (``"observation"``; ``"agent_pos"`` for BasicNav).
+        out_key: the bonus is also written at ``("next", out_key)`` (``"intrinsic_reward"``, ``[*B, 1]``).
+        k: which neighbour (the k-th nearest other row; 3, Seo et al.'s); a batch needs more than ``k`` rows.
+        features: optional feature selector applied to the state (indices, slice, callable).
+        add_to_reward: add ``scale * r_int`` to ``("next", reward_key)``.
+        scale: the weight of the bonus.
+        reward_key: the reward entry to add to.
+
+    The neighbour set is the last batch dimension: a ``[S, B]`` batch (one row of ``B`` per run) scores each run's
+    ``B`` rows among themselves.
+    """
+
+    def __init__(self, in_key="observation", out_key=INTRINSIC_REWARD_KEY, k: int = 3,
+                 features: FeatureSelector = None, add_to_reward: bool = True, scale: float = 1.0,
+                 reward_key="reward"):
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"k={k!r} is not allowed: it must be a positive integer.")
+        super().__init__(in_keys=[("next", in_key)], out_keys=[("next", out_key)])
+        self.k = k
+        self.features = features
+        self.add_to_reward = add_to_reward
+        self.scale = float(scale)
+        self.reward_key = ("next", reward_key)
+
+    @torch.no_grad()
+    def score(self, x: torch.Tensor) -> torch.Tensor:
+        """``[*L, B]`` bonuses of the rows of ``x`` (``[*L, B, p]``) among their own ``B``."""
+        n = x.shape[-2]
+        if n <= self.k:
+            raise ValueError(f"BatchKNNReward(k={self.k}): a batch of {n} rows has no {self.k}-th nearest other row; "
+                             f"sample more than k rows.")
+        d = torch.cdist(x, x, compute_mode="donot_use_mm_for_euclid_dist")
+        # each row's distance to itself (0) is the smallest, so the k-th other row is the (k+1)-th smallest
+        kth = d.topk(self.k + 1, dim=-1, largest=False).values[..., -1]
+        return torch.log1p(kth)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        if len(batch) == 0:
+            raise ValueError("BatchKNNReward scores a batch of transitions; got a tensordict without batch dims.")
+        state = tensordict.get(self.in_keys[0])
+        x = select_features(state, self.features).reshape(*batch, -1).float()
+        r = self.score(x).unsqueeze(-1)
+        tensordict.set(self.out_keys[0], r)
+        if self.add_to_reward:
+            reward = tensordict.get(self.reward_key)
+            tensordict.set(self.reward_key, reward + self.scale * r.to(reward.dtype))
+        return tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        raise RuntimeError("BatchKNNReward is a replay-buffer transform (it scores sampled batches), not an env's; "
+                           "in an env, use KNNIntrinsicReward.")
