@@ -67,8 +67,9 @@ def test_each_run_of_a_group_is_the_run_its_seed_gives_alone_and_a_killed_group_
 
 
 def test_a_group_with_the_batch_intrinsic_reward_runs_as_its_seeds_alone(tmp_path):
-    """algo.intrinsic_source=batch: the bonus is added by each run's replay when it samples, so the group reads each
-    run's own sample (not the direct storage read of plain replays) and run 0 is still the run seed=0 gives alone."""
+    """algo.intrinsic_source=batch: a single run's replay adds the bonus when it samples; the group's direct storage
+    read adds it to the stacked [S, B] batch itself, each run's rows among themselves, so run 0 is still the run
+    seed=0 gives alone (a group that skipped or pooled the bonus would not be)."""
     args = ["env=mountaincar", "algo=sac_lag_ir", "algo.intrinsic_source=batch", "algo.intrinsic_k=3", *SMALL,
             "schedule.checkpoint_every=0"]
     _run([*args, "seeds=[3,0]", f"hydra.run.dir={tmp_path / 'group'}"])

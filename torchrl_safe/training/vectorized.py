@@ -270,6 +270,7 @@ class VectorizedOffPolicyTrainer:
             raise ValueError("VectorizedOffPolicyTrainer: the runs' schedules differ.")
         self.schedule = self.trainers[0].schedule
         self._fast = None  # decided at the first sample: an empty LazyTensorStorage has no storage tensors yet
+        self._bonus = None  # the replays' BatchKNNReward, applied by the direct read (_batch_bonus)
         self.make_batched_env = make_batched_env
         self.run_policies = bool(run_policies)
         if self.run_policies and make_batched_env is None:
@@ -418,9 +419,33 @@ class VectorizedOffPolicyTrainer:
         from torchrl.data import TensorDictReplayBuffer
         from torchrl.data.replay_buffers.samplers import RandomSampler
 
+        bonuses = [self._batch_bonus(t.replay) for t in self.trainers]
+        self._bonus = bonuses[0] or None
+        if any(b is False for b in bonuses) or len({self._bonus_settings(b) for b in bonuses}) > 1:
+            return False
+        if self._bonus is not None and self._bonus.reward_key not in self.group.in_keys:
+            return False
         return all(type(t.replay) is TensorDictReplayBuffer and type(t.replay._sampler) is RandomSampler
-                   and (t.replay._transform is None or len(t.replay._transform) == 0)
                    and is_tensor_collection(getattr(t.replay._storage, "_storage", None)) for t in self.trainers)
+
+    @staticmethod
+    def _batch_bonus(replay):
+        """A replay's transform as the direct read sees it: None (no transform), its lone
+        :class:`~torchrl_safe.transforms.BatchKNNReward` adding to the reward (which the direct read applies to the
+        ``[S, B]`` stack, each run's ``B`` rows among themselves, as each replay's ``sample()`` does), else False."""
+        from torchrl_safe.transforms import BatchKNNReward
+
+        transform = getattr(replay, "_transform", None)
+        if transform is None or len(transform) == 0:
+            return None
+        if len(transform) == 1 and type(transform[0]) is BatchKNNReward and transform[0].add_to_reward:
+            return transform[0]
+        return False
+
+    @staticmethod
+    def _bonus_settings(bonus) -> tuple | None:
+        return None if bonus is None else (bonus.in_keys[0], bonus.k, repr(bonus.features), bonus.scale,
+                                           bonus.reward_key)
 
     def sample(self):
         """One batch from each run's replay, stacked to ``[S, B]`` (a TensorDict, or the tuple of ``group.in_keys``).
@@ -429,7 +454,9 @@ class VectorizedOffPolicyTrainer:
         buffers are read directly: the same index draw as ``replay.sample()`` (``RandomSampler``,
         same random numbers), then only the entries the loss reads, gathered per run from the storage tensors
         and stacked, as the tuple :meth:`VectorizedWCSAC.forward` also takes (the generic ``sample()`` +
-        ``torch.stack`` costs about as much as the batched update at Spy size).
+        ``torch.stack`` costs about as much as the batched update at Spy size). A replay transform stops the direct
+        read, except a lone :class:`~torchrl_safe.transforms.BatchKNNReward` (SAC-Lag-IR's batch bonus), which it
+        applies to the stack itself (0.58 ms per 3 x 32 batch here, against 2.8 ms through ``sample()``).
         """
         trainers = self.trainers
         if self._fast is None:
@@ -442,7 +469,14 @@ class VectorizedOffPolicyTrainer:
             return torch.stack([t.replay.sample().select(*self.group.in_keys) for t in trainers])
         idx = [t.replay._storage._rand_given_ndim(t.replay._batch_size) for t in trainers]
         columns = self._columns()
-        return tuple(torch.stack([col[i] for col, i in zip(cols, idx)]) for cols in columns)
+        batch = [torch.stack([col[i] for col, i in zip(cols, idx)]) for cols in columns]
+        if self._bonus is not None:  # the replays' BatchKNNReward, on the stack (see _batch_bonus)
+            bonus = self._bonus
+            states = torch.stack([t.replay._storage._storage.get(bonus.in_keys[0])[i] for t, i in zip(trainers, idx)])
+            slot = self.group.in_keys.index(bonus.reward_key)
+            reward = batch[slot]
+            batch[slot] = reward + bonus.scale * bonus.intrinsic_reward(states).to(reward.dtype).reshape(reward.shape)
+        return tuple(batch)
 
     def _columns(self) -> list[list[torch.Tensor]]:
         """Per entry the group reads, each run's storage tensor (looked up again when a storage was reallocated)."""

@@ -238,13 +238,16 @@ class BatchKNNReward(Transform):
         kth = d.topk(self.k + 1, dim=-1, largest=False).values[..., -1]
         return torch.log1p(kth)
 
+    def intrinsic_reward(self, state: torch.Tensor) -> torch.Tensor:
+        """``[*L, B, 1]``: the unscaled bonus of each row of ``state`` (``[*L, B, ...]``, the batch's next states)."""
+        x = select_features(state, self.features)
+        return self.score(x.reshape(*x.shape[:-1], -1).float()).unsqueeze(-1)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
         if len(batch) == 0:
             raise ValueError("BatchKNNReward scores a batch of transitions; got a tensordict without batch dims.")
-        state = tensordict.get(self.in_keys[0])
-        x = select_features(state, self.features).reshape(*batch, -1).float()
-        r = self.score(x).unsqueeze(-1)
+        r = self.intrinsic_reward(tensordict.get(self.in_keys[0]).reshape(*batch, -1))
         tensordict.set(self.out_keys[0], r)
         if self.add_to_reward:
             reward = tensordict.get(self.reward_key)
