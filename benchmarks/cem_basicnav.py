@@ -12,7 +12,8 @@ Settings: the recipe's defaults, i.e. Table 6.1 for the env (k, d, λπ, λω, T
 policy, [64, 64] ReLU cost critic), 20 trajectories per epoch, inputs normalised from the
 env's bounds, J_g in episode-cost units, MEPOL's trust-region semantics. Only the number of
 epochs is reduced (``--epochs``; the text's value is printed beside it) to fit the machine.
-SAC-Lag-RF/IR (Table 6.2) get the same number of env steps as CEM (epochs x 20 x T), one
+SAC-Lag-RF/IR (Table 6.2; ``sac_lag_ir_batch``, not run by default: SAC-Lag-IR with the k-NN neighbour drawn from
+each sampled batch, ``algo.intrinsic_source=batch``) get the same number of env steps as CEM (epochs x 20 x T), one
 gradient update per ``--sac-update-ratio`` env steps, and an evaluation (20 stochastic
 trajectories) every CEM-epoch's worth of frames. They collect from ``--sac-envs`` (10) envs at once,
 the same steps and updates per step in 100-frame batches; on BasicNav that gave 465 frames/s against
@@ -63,6 +64,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 ALGOS = ("mepol", "cem", "sac_lag_rf", "sac_lag_ir")
+# more methods, by name: the recipe's algo and its overrides (not in the default --algos)
+VARIANTS = {"sac_lag_ir_batch": ("sac_lag_ir", ["algo.intrinsic_source=batch"])}
 TEXT_EPOCHS = {"basicnav": 200, "mountaincar": 300, "cartpole": 300}
 N_TRAJ = 20
 CHECKPOINT_EPOCHS = 10  # SAC-Lag baselines: a checkpoint every 10 epochs (CEM and MEPOL: checkpoint_every=10)
@@ -70,7 +73,8 @@ CHECKPOINT_EPOCHS = 10  # SAC-Lag baselines: a checkpoint every 10 epochs (CEM a
 
 def overrides_for(args, algo: str, seed: int, resume: bool) -> list[str]:
     epochs = args.epochs or TEXT_EPOCHS[args.env]
-    out = [f"env={args.env}", f"algo={algo}", f"seed={seed}", f"num_trajectories={N_TRAJ}",
+    recipe_algo, variant = VARIANTS.get(algo, (algo, []))
+    out = [f"env={args.env}", f"algo={recipe_algo}", *variant, f"seed={seed}", f"num_trajectories={N_TRAJ}",
            "logger.backend=none", f"final_trajectories={args.final_trajectories}", f"resume={str(resume).lower()}"]
     out += list(args.set or [])
     if algo in ("cem", "mepol"):
@@ -201,7 +205,7 @@ def record(args, algo: str, seed: int, run_dir: Path, plain: dict, final: dict, 
     final["settings"] = {k: plain["algo"].get(k) for k in ("k", "kl_threshold", "lr_policy", "lr_safety",
                                                           "policy_hidden", "cost_units", "cost_estimate",
                                                           "trust_region", "normalize_inputs", "multiplier",
-                                                          "pid_kp", "pid_kd")}
+                                                          "pid_kp", "pid_kd", "intrinsic_source", "intrinsic_k")}
     final["settings"].update(epochs=plain["epochs"], num_trajectories=plain["num_trajectories"],
                              horizon=plain["horizon"])
     (run_dir / "result.json").write_text(json.dumps(final))
@@ -279,7 +283,9 @@ def run_metrics(r: dict, d: float) -> dict:
 def parse(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="basicnav", choices=sorted(TEXT_EPOCHS))
-    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=[*ALGOS, *VARIANTS],
+                        help="methods (default: the four of the text); sac_lag_ir_batch: SAC-Lag-IR with its k-NN "
+                             "neighbour in each sampled batch (algo.intrinsic_source=batch, Seo et al.'s form)")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--epochs", type=int, default=None, help="CEM / MEPOL epochs (default: Table 6.1's)")
     parser.add_argument("--policy-hidden", default=None, help="e.g. 64,64 (default: Table 6.1's [300, 300])")
@@ -364,7 +370,7 @@ def report(args, results, wall):
         if multiplier == "pid":
             multiplier += f" (Kp {sc.get('pid_kp'):g}, Ki = λω, Kd {sc.get('pid_kd'):g})"
         head += f", CEM's ω update {multiplier}"
-    if algos & {"sac_lag_rf", "sac_lag_ir"}:
+    if any(a.startswith("sac_lag") for a in algos):
         head += f"; SAC-Lag: same env steps, 1 update / {args.sac_update_ratio} steps"
     head += f"; d = {d:g}; " + (f"wall {wall / 60:.1f} min" if wall is not None else "report only")
     lines = [
@@ -414,7 +420,7 @@ def report(args, results, wall):
                 f"  [{'yes' if h_cem >= bar_h else 'no '}] the same against the {len(healthy)} MEPOL seeds that ended "
                 f"above their initial entropy (the others collapsed): {h_cem:.3f} vs {bar_h:.3f} "
                 f"(MEPOL {h_h:.3f}; short by {max(0.0, bar_h - h_cem):.3f} nats)")
-    sac = [a for a in ("sac_lag_rf", "sac_lag_ir") if a in summary]
+    sac = [a for a in summary if a.startswith("sac_lag")]
     if sac and "cem" in summary:
         h_cem = statistics.fmean(m["H_last10"] for m in summary["cem"])
         for a in sac:

@@ -82,6 +82,30 @@ def test_sac_baselines_collect_from_parallel_envs_at_the_same_env_steps(tmp_path
         b.parse(["--sac-envs", "0"])
 
 
+def test_sac_lag_ir_batch_is_sac_lag_ir_with_the_batch_neighbour_tabled_as_its_own_method(tmp_path, capsys):
+    b = bench()
+    base = ["--env", "basicnav", "--epochs", "2", "--seeds", "1", "--results", str(tmp_path), "--out",
+            str(tmp_path / "gone")]
+    args = b.parse(base + ["--algos", "cem", "sac_lag_ir", "sac_lag_ir_batch"])
+    window, batch = (b.overrides_for(args, a, 0, resume=False) for a in ("sac_lag_ir", "sac_lag_ir_batch"))
+    assert "algo=sac_lag_ir" in batch and "algo.intrinsic_source=batch" in batch
+    assert sorted(set(batch) - set(window)) == ["algo.intrinsic_source=batch"]  # the same run otherwise
+    assert b.committed_path(args, "sac_lag_ir_batch", 0).name == "sac_lag_ir_batch_seed0.json"
+    assert "sac_lag_ir_batch" not in b.parse(base).algos  # not one of the text's four by default
+    for algo, h in (("cem", 0.5), ("sac_lag_ir", 0.9), ("sac_lag_ir_batch", 0.2)):
+        history = [{"entropy": h, "episode_cost": 1.0, "frames": 24000 * (e + 1)} for e in range(2)]
+        run = {"algo": algo, "seed": 0, "entropy": h, "episode_cost": 1.0, "cost_limit": 10.0, "safe_coverage": 0.5,
+               "history": history, "settings": {"horizon": 1200}, "launch": b.launch_of(args, algo, 0)}
+        b.committed_path(args, algo, 0).parent.mkdir(parents=True, exist_ok=True)
+        b.committed_path(args, algo, 0).write_text(json.dumps(run))
+    b.main(base + ["--algos", "cem", "sac_lag_ir", "sac_lag_ir_batch", "--report-only"])
+    out = capsys.readouterr().out
+    assert "| sac_lag_ir_batch | 1 | 0.200 ± 0.000 |" in out
+    assert "[no ] sac_lag_ir explores less than CEM" in out and "[yes] sac_lag_ir_batch explores less than CEM" in out
+    with pytest.raises(SystemExit):
+        b.parse(base + ["--algos", "sac_lag_ir_window"])
+
+
 def test_a_finished_run_is_committed_as_soon_as_it_ends(tmp_path):
     """run_one writes the committed copy itself (not only main at the end), so a benchmark stopped after some runs
     keeps them; a second call reuses it without training."""
