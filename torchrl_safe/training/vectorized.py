@@ -420,7 +420,7 @@ class VectorizedOffPolicyTrainer:
         from torchrl.data.replay_buffers.samplers import RandomSampler
 
         bonuses = [self._batch_bonus(t.replay) for t in self.trainers]
-        self._bonus = bonuses[0] or None
+        self._bonus = bonuses[0] if bonuses[0] is not False else None
         if any(b is False for b in bonuses) or len({self._bonus_settings(b) for b in bonuses}) > 1:
             return False
         if self._bonus is not None and self._bonus.reward_key not in self.group.in_keys:
