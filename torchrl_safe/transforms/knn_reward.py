@@ -239,9 +239,8 @@ class BatchKNNReward(Transform):
         return torch.log1p(kth)
 
     def intrinsic_reward(self, state: torch.Tensor) -> torch.Tensor:
-        """``[*L, B, 1]``: the unscaled bonus of each row of ``state`` (``[*L, B, ...]``, the batch's next states)."""
-        x = select_features(state, self.features)
-        return self.score(x.reshape(*x.shape[:-1], -1).float()).unsqueeze(-1)
+        """``[*L, B, 1]``: the unscaled bonus of each row of ``state`` (``[*L, B, p]``, the batch's next states)."""
+        return self.score(select_features(state, self.features).float()).unsqueeze(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
