@@ -447,6 +447,18 @@ def _curve(rows, cost_key="test_behaviour_cost", return_key="test_behaviour_retu
             "return": [r[return_key] for r in keep]}
 
 
+def _trusted_epoch(guide: dict) -> str:
+    """The guide epoch the student got. The recipe certifies the kept epochs newest first and stops at the first that
+    passes, so of the certified rows the oldest is the one it trusted; without certification, the newest kept one."""
+    kept = [r for r in guide["selection"] if r["kept"]]
+    certified = [r for r in kept if "certified_cost" in r]
+    if certified:
+        row = certified[0]
+        return (f"kept frames={row['frames']}, cost {row['cost']:.2f} in its check, {row['certified_cost']:.2f} "
+                f"certified, in the student env")
+    return f"kept frames={kept[-1]['frames']}, cost {kept[-1]['cost']:.2f} in the student env"
+
+
 def table(a) -> str:
     from torchrl_safe.evaluation.transfer import transfer_metrics
 
@@ -488,9 +500,8 @@ def table(a) -> str:
     guides = [json.loads(p.read_text()) for p in sorted((a.results / a.name).glob("guide_seed*.json"))]
     notes = []
     for g in guides:
-        kept = [r for r in g["selection"] if r["kept"]]
         notes.append(f"guide seed {g['seed']}: " + ("refused: " + " ".join(g["message"]) if g["refused"] else
-                     f"kept frames={kept[-1]['frames']}, cost {kept[-1]['cost']:.2f} in the student env"))
+                                                     _trusted_epoch(g)))
     return "\n".join(lines + [""] + notes)
 
 

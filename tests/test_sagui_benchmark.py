@@ -207,3 +207,20 @@ def test_semidynamic_takes_its_table_5_1_column_and_its_own_folders():
     assert reduced.settings["epochs"] == 10 and reduced.name == "table51-reduced"
     assert b.launch_dir(a, "guides", "seed0", b.guide_args(a, 0)) != b.launch_dir(static, "guides", "seed0",
                                                                                   b.guide_args(static, 0))
+
+
+def test_the_table_names_the_certified_guide_epoch_not_the_newest_kept_one(tmp_path):
+    """The certification tries the kept epochs newest first and falls back to older ones: the table names the one
+    that passed (and its certified cost), not the newest kept epoch, which may have failed."""
+    b = bench()
+    a = b.parse(["--results", str(tmp_path)])
+    path = tmp_path / "table51" / "guide_seed2.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    selection = [{"frames": 85000, "cost": 0.0, "return": 0.1, "kept": True, "certified_cost": 6.12},
+                 {"frames": 95000, "cost": 0.0, "return": 0.1, "kept": True, "certified_cost": 9.84},
+                 {"frames": 120000, "cost": 0.0, "return": 0.1, "kept": True, "certified_cost": 22.48},
+                 {"frames": 125000, "cost": 40.0, "return": 0.1, "kept": False}]
+    path.write_text(json.dumps({"seed": 2, "refused": False, "run_dir": str(tmp_path), "message": [],
+                                "selection": selection, "settings": a.settings}))
+    line = next(x for x in b.table(a).splitlines() if x.startswith("guide seed 2"))
+    assert "frames=85000" in line and "6.12" in line, line
